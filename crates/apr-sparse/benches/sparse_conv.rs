@@ -10,7 +10,9 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use apr_sparse::{CoordinateManager, CoordinateSet, KernelMap, sparse_conv, sparse_conv_composed};
+use apr_sparse::{
+    CoordinateManager, CoordinateSet, KernelMap, kernels, sparse_conv, sparse_conv_composed,
+};
 use candle_core::{Device, Tensor, Var};
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::SeedableRng;
@@ -138,6 +140,29 @@ fn benches(c: &mut Criterion) {
     let y = sparse_conv(x.as_tensor(), w.as_tensor(), &map).unwrap();
     let loss = (&y * &g).unwrap().sum_all().unwrap();
     group.bench_function("backward_fused", |b| b.iter(|| loss.backward().unwrap()));
+    let xs = x
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let ws = w
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let gs = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let mt = map.transposed();
+    group.bench_function("kernel_forward", |b| {
+        b.iter(|| kernels::conv_forward(&map, &xs, C, &ws, C, false))
+    });
+    group.bench_function("kernel_grad_input", |b| {
+        b.iter(|| kernels::conv_forward(&mt, &gs, C, &ws, C, true))
+    });
+    group.bench_function("kernel_grad_weight", |b| {
+        b.iter(|| kernels::conv_weight_grad(&map, &xs, C, &gs, C))
+    });
     let one = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()

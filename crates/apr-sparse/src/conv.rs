@@ -103,11 +103,20 @@ impl CustomOp2 for ConvOp {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let back = ConvOp {
-            map: self.map.transposed(),
-            weight_transposed: !self.weight_transposed,
+        // Inputs that are neither variables nor computed from one get no gradient (e.g. the
+        // constant-one input features of a network).
+        let dx = if x.track_op() {
+            let back = ConvOp {
+                map: self.map.transposed(),
+                weight_transposed: !self.weight_transposed,
+            };
+            Some(grad.apply_op2_no_bwd(w, &back)?)
+        } else {
+            None
         };
-        let dx = grad.apply_op2_no_bwd(w, &back)?;
+        if !w.track_op() {
+            return Ok((dx, None));
+        }
         let dw = if self.weight_transposed {
             // w is [K, C_out, C_in]: its gradient is the per-offset transpose of Σ xᵀ g.
             x.apply_op2_no_bwd(
@@ -126,7 +135,7 @@ impl CustomOp2 for ConvOp {
                 },
             )?
         };
-        Ok((Some(dx), Some(dw)))
+        Ok((dx, Some(dw)))
     }
 }
 
@@ -477,7 +486,7 @@ impl SparseConv3d {
             (sparse_conv(x.features(), &self.kernel, &map)?, set)
         };
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => crate::pointwise::add_bias(&y, b)?,
             None => y,
         };
         SparseTensor::on_set(y, set, x.manager().clone())

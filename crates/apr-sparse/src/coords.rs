@@ -5,7 +5,6 @@
 //! of tensor stride `s` holds only multiples of `s`. Each coordinate packs into one `u64` key
 //! (10 bits of batch, 18 signed bits per axis), so lookups hash one integer.
 
-use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use crate::{Error, Result};
@@ -173,22 +172,35 @@ impl CoordinateSet {
         pack(c).and_then(|k| self.index.get(&k).copied())
     }
 
-    /// For each row of `queries`, the row of `query + offset` in this set, looked up in
-    /// parallel over fixed chunks (the result does not depend on the thread count).
-    pub(crate) fn lookup_shifted(
-        &self,
-        queries: &[[i32; 4]],
-        offset: [i32; 3],
-    ) -> Vec<Option<u32>> {
-        queries
-            .par_chunks(4096)
-            .flat_map_iter(|chunk| {
-                chunk.iter().map(move |q| {
-                    self.row([q[0], q[1] + offset[0], q[2] + offset[1], q[3] + offset[2]])
-                })
-            })
-            .collect()
+    /// The row of a packed key.
+    #[inline]
+    pub(crate) fn row_of_key(&self, key: u64) -> Option<u32> {
+        self.index.get(&key).copied()
     }
+
+    /// Per-axis `[min, max]` of the spatial coordinates (`None` when empty).
+    pub(crate) fn bounds(&self) -> Option<[[i32; 2]; 3]> {
+        let first = self.coords.first()?;
+        let mut b = [
+            [first[1], first[1]],
+            [first[2], first[2]],
+            [first[3], first[3]],
+        ];
+        for c in &self.coords {
+            for a in 0..3 {
+                b[a][0] = b[a][0].min(c[a + 1]);
+                b[a][1] = b[a][1].max(c[a + 1]);
+            }
+        }
+        Some(b)
+    }
+}
+
+/// The change of a packed key when the spatial coordinates move by `d` (valid while every
+/// moved coordinate stays inside the packed range).
+#[inline]
+pub(crate) fn key_delta(d: [i32; 3]) -> i64 {
+    ((d[0] as i64) << 36) + ((d[1] as i64) << 18) + d[2] as i64
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 
 use candle_core::Tensor;
 
+use crate::pointwise;
 use crate::tensor::SparseTensor;
 use crate::{Error, Result};
 
@@ -11,7 +12,7 @@ use crate::{Error, Result};
 /// # Shapes
 /// * `x`: features `[N, C]`; result `[N, C]` on the same coordinates
 pub fn relu(x: &SparseTensor) -> Result<SparseTensor> {
-    x.with_features(x.features().relu()?)
+    x.with_features(pointwise::relu(x.features())?)
 }
 
 /// `a + b` on the same coordinates (a residual connection).
@@ -29,6 +30,21 @@ pub fn add(a: &SparseTensor, b: &SparseTensor) -> Result<SparseTensor> {
     a.with_features((a.features() + b.features())?)
 }
 
+/// `max(a + b, 0)` on the same coordinates, fused (the end of a residual block).
+///
+/// # Shapes
+/// * `a`, `b`: features `[N, C]` on one coordinate set; result `[N, C]`
+pub fn add_relu(a: &SparseTensor, b: &SparseTensor) -> Result<SparseTensor> {
+    if !a.same_coordinates(b) {
+        return Err(Error::CoordinateMismatch {
+            op: "add_relu",
+            left: a.tensor_stride(),
+            right: b.tensor_stride(),
+        });
+    }
+    a.with_features(pointwise::add_relu(a.features(), b.features())?)
+}
+
 /// Per-row L2 normalisation `x / √(Σ_c x_c² + ε)` of a feature matrix. FCGF divides by the
 /// plain norm (method-spec §3.1, step 11); the `ε` keeps the gradient finite for a zero row
 /// (the gradient of `√s` is infinite at `s = 0`).
@@ -39,6 +55,17 @@ pub fn l2_normalize_features(x: &Tensor, eps: f64) -> Result<Tensor> {
     if !(eps > 0.0 && eps.is_finite()) {
         return Err(Error::invalid("eps", eps, "must be positive and finite"));
     }
+    if x.rank() != 2 {
+        return Err(Error::shape("l2_normalize input", "[N, C]", x.dims()));
+    }
+    Ok(pointwise::l2_normalize(x, eps)?)
+}
+
+/// [`l2_normalize_features`] composed from candle ops (the oracle of the fused kernel).
+///
+/// # Shapes
+/// * `x`: `[N, C]`; result `[N, C]`
+pub fn l2_normalize_features_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
     let norm = (x.sqr()?.sum_keepdim(1)? + eps)?.sqrt()?;
     Ok(x.broadcast_div(&norm)?)
 }

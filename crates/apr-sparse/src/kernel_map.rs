@@ -25,7 +25,9 @@
 
 use std::sync::{Arc, OnceLock};
 
-use crate::coords::CoordinateSet;
+use rayon::prelude::*;
+
+use crate::coords::{COORD_LIMIT, CoordinateSet, key_delta, pack};
 use crate::{Error, Result};
 
 /// The kernel offsets of an odd cubic kernel in MinkowskiEngine order (see the module docs),
@@ -202,19 +204,61 @@ impl KernelMap {
         kernel_size: u32,
     ) -> Result<KernelMap> {
         let offsets = kernel_offsets(kernel_size)?;
+        let num_k = offsets.len();
         let s = input.tensor_stride() as i32;
-        let mut pairs = Vec::with_capacity(offsets.len());
-        for d in &offsets {
-            let found = input.lookup_shifted(output.coords(), [d[0] * s, d[1] * s, d[2] * s]);
-            let mut ins = Vec::new();
-            let mut outs = Vec::new();
-            for (o, hit) in found.into_iter().enumerate() {
-                if let Some(i) = hit {
-                    ins.push(i);
-                    outs.push(o as u32);
+        let reach = (kernel_size / 2) as i32 * s;
+        // Shifting a packed key by a packed offset is exact while no moved coordinate leaves
+        // the packed range; otherwise look every neighbour up from its coordinate.
+        let shift_keys = output.bounds().is_none_or(|b| {
+            b.iter()
+                .all(|ax| ax[0] - reach > -COORD_LIMIT && ax[1] + reach < COORD_LIMIT)
+        });
+        let deltas: Vec<i64> = offsets
+            .iter()
+            .map(|d| key_delta([d[0] * s, d[1] * s, d[2] * s]))
+            .collect();
+        const CHUNK: usize = 2048;
+        type Pairs = Vec<(Vec<u32>, Vec<u32>)>;
+        let parts: Vec<Pairs> = output
+            .coords()
+            .par_chunks(CHUNK)
+            .enumerate()
+            .map(|(ci, chunk)| {
+                let mut per_k: Pairs = (0..num_k).map(|_| (Vec::new(), Vec::new())).collect();
+                for (j, c) in chunk.iter().enumerate() {
+                    let o = (ci * CHUNK + j) as u32;
+                    if shift_keys {
+                        let key = pack(*c).map_or(0, |k| k as i64);
+                        for (k, d) in deltas.iter().enumerate() {
+                            if let Some(i) = input.row_of_key((key + d) as u64) {
+                                per_k[k].0.push(i);
+                                per_k[k].1.push(o);
+                            }
+                        }
+                    } else {
+                        for (k, d) in offsets.iter().enumerate() {
+                            let q = [c[0], c[1] + d[0] * s, c[2] + d[1] * s, c[3] + d[2] * s];
+                            if let Some(i) = input.row(q) {
+                                per_k[k].0.push(i);
+                                per_k[k].1.push(o);
+                            }
+                        }
+                    }
                 }
+                per_k
+            })
+            .collect();
+        let mut pairs: Pairs = (0..num_k)
+            .map(|k| {
+                let n = parts.iter().map(|p| p[k].0.len()).sum();
+                (Vec::with_capacity(n), Vec::with_capacity(n))
+            })
+            .collect();
+        for part in parts {
+            for (k, (i, o)) in part.into_iter().enumerate() {
+                pairs[k].0.extend(i);
+                pairs[k].1.extend(o);
             }
-            pairs.push((ins, outs));
         }
         Self::from_pairs(kind, kernel_size, input.len(), output.len(), pairs)
     }

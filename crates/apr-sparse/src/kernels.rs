@@ -11,6 +11,9 @@
 //!   most [`WGRAD_CHUNK`] pairs of one offset, in parallel, then summed per offset in chunk
 //!   order.
 //!
+//! With at most [`DIRECT_CHANNELS`] input or output channels (the first layer of a network
+//! fed with one constant channel) both kernels multiply-add pair by pair instead.
+//!
 //! The gradient with respect to the input features is [`conv_forward`] on the transposed map
 //! with `W_kᵀ`. Every floating-point sum runs in an order fixed by the kernel map alone, so all
 //! three results are bitwise identical across runs and thread counts.
@@ -23,8 +26,21 @@ use crate::kernel_map::KernelMap;
 /// Pairs per weight-gradient task.
 pub const WGRAD_CHUNK: usize = 4096;
 
+/// Below this many input or output channels the kernels multiply-add pair by pair instead
+/// of calling a GEMM (a GEMM with an inner or outer dimension of 1–4 is mostly overhead).
+pub const DIRECT_CHANNELS: usize = 4;
+
 /// The element types the kernels run on (`f32`, `f64`).
-pub trait Element: Copy + Send + Sync + Default + std::ops::AddAssign + 'static {
+pub trait Element:
+    Copy
+    + Send
+    + Sync
+    + Default
+    + std::ops::AddAssign
+    + std::ops::Add<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + 'static
+{
     /// The multiplicative identity.
     const ONE: Self;
 }
@@ -35,6 +51,34 @@ impl Element for f32 {
 
 impl Element for f64 {
     const ONE: f64 = 1.0;
+}
+
+/// [`Element`]s that convert to and from `f64` (used for exact per-channel sums).
+pub(crate) trait Real: Element + candle_core::WithDType {
+    fn to64(self) -> f64;
+    fn from64(v: f64) -> Self;
+}
+
+impl Real for f32 {
+    #[inline]
+    fn to64(self) -> f64 {
+        self as f64
+    }
+    #[inline]
+    fn from64(v: f64) -> Self {
+        v as f32
+    }
+}
+
+impl Real for f64 {
+    #[inline]
+    fn to64(self) -> f64 {
+        self
+    }
+    #[inline]
+    fn from64(v: f64) -> Self {
+        v
+    }
 }
 
 /// A row-major matrix view `(ptr, row stride, column stride)`.
@@ -153,6 +197,32 @@ pub fn conv_forward<T: Element>(
                 let m = e - s;
                 let ins = &in_rows[s..e];
                 let outs = &out_rows[s..e];
+                if c_in.min(c_out) <= DIRECT_CHANNELS {
+                    // Too narrow for a GEMM to pay off: multiply-add pair by pair.
+                    let wk = &w[k * c_in * c_out..(k + 1) * c_in * c_out];
+                    for (&i, &o) in ins.iter().zip(outs) {
+                        let xr = &x[i as usize * c_in..(i as usize + 1) * c_in];
+                        let dst = &mut block[(o as usize - o0) * c_out..][..c_out];
+                        if weight_transposed {
+                            // W_k(r, c) = wk[c·c_in + r]: a dot product per output channel.
+                            for (c, d) in dst.iter_mut().enumerate() {
+                                let mut acc = T::default();
+                                for (&xv, &wv) in xr.iter().zip(&wk[c * c_in..(c + 1) * c_in]) {
+                                    acc += xv * wv;
+                                }
+                                *d += acc;
+                            }
+                        } else {
+                            for (r, &xv) in xr.iter().enumerate() {
+                                for (d, &wv) in dst.iter_mut().zip(&wk[r * c_out..(r + 1) * c_out])
+                                {
+                                    *d += xv * wv;
+                                }
+                            }
+                        }
+                    }
+                    continue;
+                }
                 let lhs = if consecutive(ins) {
                     View {
                         // SAFETY: ins[0] + m - 1 < num_in, checked when the map was built.
@@ -216,6 +286,18 @@ pub fn conv_weight_grad<T: Element>(
     g: &[T],
     c_out: usize,
 ) -> Vec<T> {
+    conv_weight_grad_chunked(map, x, c_in, g, c_out, WGRAD_CHUNK)
+}
+
+#[doc(hidden)]
+pub fn conv_weight_grad_chunked<T: Element>(
+    map: &KernelMap,
+    x: &[T],
+    c_in: usize,
+    g: &[T],
+    c_out: usize,
+    chunk: usize,
+) -> Vec<T> {
     let num_k = map.kernel_volume();
     assert_eq!(
         x.len(),
@@ -238,7 +320,7 @@ pub fn conv_weight_grad<T: Element>(
         let (s, e) = map.offset_range(k);
         let mut a = s;
         while a < e {
-            let b = (a + WGRAD_CHUNK).min(e);
+            let b = (a + chunk).min(e);
             tasks.push((k, a, b));
             a = b;
         }
@@ -251,6 +333,19 @@ pub fn conv_weight_grad<T: Element>(
             let m = e - s;
             let ins = &in_rows[s..e];
             let outs = &out_rows[s..e];
+            if c_in.min(c_out) <= DIRECT_CHANNELS {
+                let mut part = vec![T::default(); size];
+                for (&i, &o) in ins.iter().zip(outs) {
+                    let xr = &x[i as usize * c_in..(i as usize + 1) * c_in];
+                    let gr = &g[o as usize * c_out..(o as usize + 1) * c_out];
+                    for (r, &xv) in xr.iter().enumerate() {
+                        for (p, &gv) in part[r * c_out..(r + 1) * c_out].iter_mut().zip(gr) {
+                            *p += xv * gv;
+                        }
+                    }
+                }
+                return part;
+            }
             let mut xb = Vec::new();
             let mut gb = Vec::new();
             let xp = if consecutive(ins) {

@@ -39,6 +39,7 @@ pub mod kernel_map;
 pub mod kernels;
 pub mod manager;
 pub mod norm;
+pub mod pointwise;
 pub mod tensor;
 
 pub use conv::{

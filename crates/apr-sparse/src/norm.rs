@@ -20,7 +20,8 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
-use crate::kernels::Element;
+use crate::kernels::Real;
+use crate::pointwise::channel_affine;
 use crate::tensor::SparseTensor;
 use crate::{Error, Result};
 
@@ -50,29 +51,6 @@ impl Default for BatchNormConfig {
 struct Stats {
     mean: Vec<f64>,
     var: Vec<f64>,
-}
-
-trait Real: Element + candle_core::WithDType {
-    fn to64(self) -> f64;
-    fn from64(v: f64) -> Self;
-}
-
-impl Real for f32 {
-    fn to64(self) -> f64 {
-        self as f64
-    }
-    fn from64(v: f64) -> Self {
-        v as f32
-    }
-}
-
-impl Real for f64 {
-    fn to64(self) -> f64 {
-        self
-    }
-    fn from64(v: f64) -> Self {
-        v
-    }
 }
 
 /// Σ over rows of `f(row)` per channel, over fixed chunks combined in order.
@@ -444,7 +422,7 @@ impl BatchNorm {
                 .recip()?;
             let scale = (&self.weight * inv)?;
             let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
-            return Ok(x.broadcast_mul(&scale)?.broadcast_add(&shift)?);
+            return Ok(channel_affine(x, &scale, &shift)?);
         }
         let n = d[0];
         if n < 2 {

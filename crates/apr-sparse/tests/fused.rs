@@ -52,8 +52,11 @@ fn run(
 fn fused_equals_composed() {
     for dtype in [DType::F64, DType::F32] {
         let tol = if dtype == DType::F64 { 1e-11 } else { 2e-4 };
-        for (name, map) in maps() {
-            let (c_in, c_out) = (9, 7);
+        // (9, 7) runs the GEMM path, (1, 32) and (32, 2) the pair-by-pair path.
+        for ((name, map), (c_in, c_out)) in maps()
+            .into_iter()
+            .flat_map(|m| [(9, 7), (1, 32), (32, 2)].map(|c| (m.clone(), c)))
+        {
             let x = Var::from_tensor(&random_tensor(2, map.num_in(), c_in, dtype)).unwrap();
             let w = Var::from_tensor(&random_shaped(
                 3,
@@ -72,7 +75,10 @@ fn fused_equals_composed() {
             ] {
                 let scale = max_abs_diff(b, &b.zeros_like().unwrap()).max(1.0);
                 let d = max_abs_diff(a, b) / scale;
-                assert!(d < tol, "{name} {dtype:?} {what}: relative difference {d}");
+                assert!(
+                    d < tol,
+                    "{name} {c_in}→{c_out} {dtype:?} {what}: relative difference {d}"
+                );
             }
         }
     }
