@@ -84,19 +84,32 @@ pub fn aggregate(
 ) -> Result<(PointCloud, [f32; 3], f32, usize)> {
     config.validate()?;
     let (center, r2) = crop_sphere(key, config.crop_center)?;
-    let pieces: Vec<PointCloud> = frames
+    let first_point = config.voxelization == Voxelization::FirstPoint;
+    // Per frame, in parallel: align, crop and, for first-point voxels, keep each frame's own
+    // representatives. The first point of a voxel in the concatenation is the representative
+    // of the first frame that reaches it, so quantizing the concatenated representatives gives
+    // exactly `quantize(concat(frames))` (same grid, same order) at a fraction of the hashing.
+    let pieces: Vec<(PointCloud, usize)> = frames
         .par_iter()
         .map(|(frame, key_from_frame)| {
             let moved = frame.transformed(key_from_frame);
-            moved.filter(|_, p| dist_sq(p, &center) < r2)
+            let cropped = moved.filter(|_, p| dist_sq(p, &center) < r2);
+            let n = cropped.len();
+            if first_point {
+                Ok((
+                    apr_cloud::voxel::quantize_cloud(&cropped, config.voxel_size)?.0,
+                    n,
+                ))
+            } else {
+                Ok((cropped, n))
+            }
         })
-        .collect();
+        .collect::<Result<_>>()?;
     let mut all = PointCloud::default();
-    let total: usize = pieces.iter().map(PointCloud::len).sum();
-    for piece in &pieces {
+    let total: usize = pieces.iter().map(|p| p.1).sum();
+    for (piece, _) in &pieces {
         all.extend(piece);
     }
-    debug_assert_eq!(all.len(), total);
     let cloud = match config.voxelization {
         Voxelization::FirstPoint => apr_cloud::voxel::quantize_cloud(&all, config.voxel_size)?.0,
         Voxelization::Centroid => apr_cloud::voxel::voxel_downsample(&all, config.voxel_size)?,
@@ -305,6 +318,31 @@ mod tests {
                 assert_eq!(uniq.len(), coords.len());
             }
         }
+    }
+
+    #[test]
+    fn per_frame_prequantization_equals_quantizing_the_concatenation() {
+        let seq = corridor(60);
+        let cfg = AggregateConfig {
+            num_per_side: 2,
+            spacing: 5.0,
+            ..Default::default()
+        };
+        let apc = build_apc(&seq, 30, &cfg).unwrap();
+        let raw = build_apc(
+            &seq,
+            30,
+            &AggregateConfig {
+                voxelization: Voxelization::None,
+                ..cfg.clone()
+            },
+        )
+        .unwrap();
+        let direct = apr_cloud::voxel::quantize_cloud(&raw.cloud, cfg.voxel_size)
+            .unwrap()
+            .0;
+        assert_eq!(apc.cloud, direct);
+        assert_eq!(apc.num_cropped_points, raw.cloud.len());
     }
 
     #[test]

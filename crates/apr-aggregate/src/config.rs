@@ -105,6 +105,16 @@ impl AggregateConfig {
         }
     }
 
+    /// N_disturb for the reference's `mutate_neighbour_percentage` p: `int(p · 2ψ)` frames
+    /// (method-spec §5.5 step 2; `train_apr_nuscenes.sh` sets 0.9, method-spec §5.15 item 13).
+    pub fn num_disturbed_for_fraction(&self, fraction: f64) -> usize {
+        if fraction.is_finite() && fraction > 0.0 {
+            ((fraction * (2 * self.num_per_side) as f64) as usize).min(2 * self.num_per_side)
+        } else {
+            0
+        }
+    }
+
     /// The search window on each side [frames]: `window_frames`, or `floor(10·ψ·α)`.
     pub fn window(&self) -> usize {
         self.window_frames
@@ -173,6 +183,9 @@ mod tests {
         let c = AggregateConfig::default();
         assert_eq!((c.num_per_side, c.spacing, c.voxel_size), (3, 10.0, 0.3));
         assert_eq!(c.window(), 300);
+        assert_eq!(c.num_disturbed_for_fraction(0.9), 5); // int(0.9 · 6)
+        assert_eq!(c.num_disturbed_for_fraction(0.0), 0);
+        assert_eq!(c.num_disturbed_for_fraction(2.0), 6);
         assert!(c.validate().is_ok());
     }
 

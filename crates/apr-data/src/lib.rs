@@ -38,8 +38,8 @@ pub use error::{Error, Result};
 pub use frame_cache::FrameCache;
 pub use low_overlap::{LowOverlapConfig, LowOverlapOutcome, LowOverlapPass, distill_low_overlap};
 pub use overlap::{
-    OverlapConfig, OverlapDirection, OverlapDownsample, PreparedScan, pair_overlap, prepare_scan,
-    prepared_overlap, sequence_overlaps,
+    OverlapConfig, OverlapDirection, OverlapDownsample, PreparedScan, RadiusGrid, pair_overlap,
+    prepare_scan, prepared_overlap, sequence_overlaps,
 };
 pub use pairs::{HEADER, Pair, PairCheck, PairList, check_pairs, load_pairs};
 pub use refine::{Composition, IcpRefineConfig, RefinedPair, RefinedPoseCache, refine_pair};

@@ -29,8 +29,9 @@
 
 use std::sync::Arc;
 
-use apr_cloud::{KdTree, PointCloud, Pose, overlap_ratio_with_tree};
+use apr_cloud::{PointCloud, Pose, dist_sq, transform_points};
 use rayon::prelude::*;
+use rustc_hash::FxHashMap;
 use serde::{Deserialize, Serialize};
 
 use crate::frame_cache::FrameCache;
@@ -119,13 +120,122 @@ impl OverlapConfig {
     }
 }
 
+/// "Is there a point within `r`?" over a hash grid of cells of edge `2r`.
+///
+/// A ball of radius `r` about a query meets at most a 2 × 2 × 2 block of `2r` cells (the
+/// neighbours on the query's side of its cell's mid-planes), so a query visits 8 cells (27 in
+/// the worst tie) and stops at the first hit.
+/// This fixed-radius test is the whole of what an overlap ratio needs; on 20k-point KITTI
+/// scans it measured several times faster than exact nearest-neighbour queries, which must
+/// search far for the many points without a partner (docs/PERFORMANCE.md). The answer equals
+/// `nearest(q).distance_sq <= r²` exactly.
+#[derive(Debug, Clone)]
+pub struct RadiusGrid {
+    radius: f32,
+    inv_cell: f32,
+    cells: FxHashMap<u64, (u32, u32)>,
+    points: Vec<[f32; 3]>,
+}
+
+#[inline]
+fn cell_key(c: [i64; 3]) -> u64 {
+    // 21 bits per axis; far-apart cells that wrap onto one key only add candidates, which the
+    // exact distance test then rejects.
+    let f = |v: i64| (v as u64) & 0x1f_ffff;
+    f(c[0]) | (f(c[1]) << 21) | (f(c[2]) << 42)
+}
+
+impl RadiusGrid {
+    /// Indexes `points` for queries of radius `radius` [m] (> 0, finite; points finite).
+    pub fn new(points: &[[f32; 3]], radius: f32) -> Result<RadiusGrid> {
+        if !(radius.is_finite() && radius > 0.0) {
+            return Err(Error::invalid(
+                "radius",
+                radius,
+                "must be a positive finite length [m]",
+            ));
+        }
+        apr_cloud::check_finite(points)?;
+        let inv_cell = 1.0 / (2.0 * radius);
+        let cell_of = |p: &[f32; 3]| p.map(|v| (v * inv_cell).floor() as i64);
+        let mut keyed: Vec<(u64, [f32; 3])> =
+            points.iter().map(|p| (cell_key(cell_of(p)), *p)).collect();
+        keyed.sort_unstable_by_key(|k| k.0);
+        let mut cells = FxHashMap::default();
+        cells.reserve(keyed.len() / 4);
+        let mut start = 0usize;
+        while start < keyed.len() {
+            let key = keyed[start].0;
+            let mut end = start + 1;
+            while end < keyed.len() && keyed[end].0 == key {
+                end += 1;
+            }
+            cells.insert(key, (start as u32, (end - start) as u32));
+            start = end;
+        }
+        Ok(RadiusGrid {
+            radius,
+            inv_cell,
+            cells,
+            points: keyed.into_iter().map(|k| k.1).collect(),
+        })
+    }
+
+    /// Number of indexed points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether nothing is indexed.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Whether some indexed point lies within the radius of `q` (inclusive).
+    #[inline]
+    pub fn any_within(&self, q: &[f32; 3]) -> bool {
+        let r2 = self.radius * self.radius;
+        // A point within r has its scaled coordinate within 0.5 of the query's; the margin
+        // covers the rounding of the products, so the block is 2 cells per axis (3 at a tie).
+        const MARGIN: f32 = 1e-4;
+        let s = q.map(|v| v * self.inv_cell);
+        let lo = s.map(|v| (v - 0.5 - MARGIN).floor() as i64);
+        let hi = s.map(|v| (v + 0.5 + MARGIN).floor() as i64);
+        for x in lo[0]..=hi[0] {
+            for y in lo[1]..=hi[1] {
+                for z in lo[2]..=hi[2] {
+                    if let Some(&(start, len)) = self.cells.get(&cell_key([x, y, z])) {
+                        let pts = &self.points[start as usize..(start + len) as usize];
+                        if pts.iter().any(|p| dist_sq(p, q) <= r2) {
+                            return true;
+                        }
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// The fraction of `source` points that have a point within the radius after mapping by
+    /// `target_from_source` (0 for an empty source): `apr_cloud::overlap_ratio`'s definition.
+    pub fn ratio(&self, source: &[[f32; 3]], target_from_source: &Pose) -> f64 {
+        if source.is_empty() {
+            return 0.0;
+        }
+        let mut moved = source.to_vec();
+        transform_points(&mut moved, target_from_source);
+        let hits = moved.iter().filter(|q| self.any_within(q)).count();
+        hits as f64 / source.len() as f64
+    }
+}
+
 /// A scan thinned and indexed for overlap queries.
 #[derive(Debug)]
 pub struct PreparedScan {
     /// The thinned points.
     pub points: Vec<[f32; 3]>,
-    /// A k-d tree over them.
-    pub tree: KdTree,
+    /// A fixed-radius grid over them (radius = [`OverlapConfig::radius`]).
+    pub grid: RadiusGrid,
 }
 
 /// Thins and indexes one scan.
@@ -146,8 +256,8 @@ pub fn prepare_scan(cloud: &PointCloud, config: &OverlapConfig) -> Result<Prepar
         }
         OverlapDownsample::None => cloud.positions().to_vec(),
     };
-    let tree = KdTree::new(&points)?;
-    Ok(PreparedScan { points, tree })
+    let grid = RadiusGrid::new(&points, config.radius)?;
+    Ok(PreparedScan { points, grid })
 }
 
 /// The overlap of two prepared scans under `target_from_source`.
@@ -157,28 +267,26 @@ pub fn prepared_overlap(
     target_from_source: &Pose,
     config: &OverlapConfig,
 ) -> Result<f64> {
-    let fwd = || {
-        overlap_ratio_with_tree(
-            &source.points,
-            &target.tree,
-            target_from_source,
+    config.validate()?;
+    if source.grid.radius != config.radius || target.grid.radius != config.radius {
+        return Err(Error::invalid(
+            "radius",
             config.radius,
-        )
-    };
+            "the scans were prepared for another radius",
+        ));
+    }
+    let fwd = || target.grid.ratio(&source.points, target_from_source);
     let bwd = || {
-        overlap_ratio_with_tree(
-            &target.points,
-            &source.tree,
-            &target_from_source.inverse(),
-            config.radius,
-        )
+        source
+            .grid
+            .ratio(&target.points, &target_from_source.inverse())
     };
     Ok(match config.direction {
-        OverlapDirection::SourceToTarget => fwd()?,
-        OverlapDirection::TargetToSource => bwd()?,
-        OverlapDirection::Max => fwd()?.max(bwd()?),
-        OverlapDirection::Min => fwd()?.min(bwd()?),
-        OverlapDirection::Mean => 0.5 * (fwd()? + bwd()?),
+        OverlapDirection::SourceToTarget => fwd(),
+        OverlapDirection::TargetToSource => bwd(),
+        OverlapDirection::Max => fwd().max(bwd()),
+        OverlapDirection::Min => fwd().min(bwd()),
+        OverlapDirection::Mean => 0.5 * (fwd() + bwd()),
     })
 }
 
@@ -256,6 +364,33 @@ mod tests {
         }
         // The ratio is measured after alignment: the identity would call them identical.
         assert!(pair_overlap(&a, &b, &Pose::identity(), &cfg).unwrap() > 0.99);
+    }
+
+    #[test]
+    fn radius_grid_agrees_with_exact_nearest_neighbours() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let pts: Vec<[f32; 3]> = (0..3000)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-4.0f32..4.0)))
+            .collect();
+        // Queries near, far and exactly on cell boundaries (multiples of 2r = 0.6).
+        let mut queries: Vec<[f32; 3]> = (0..3000)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-5.0f32..5.0)))
+            .collect();
+        queries.extend((0..50).map(|i| [i as f32 * 0.6 - 15.0, 0.6, -1.2]));
+        let grid = RadiusGrid::new(&pts, 0.3).unwrap();
+        let tree = apr_cloud::KdTree::new(&pts).unwrap();
+        let mut hits = 0;
+        for q in &queries {
+            let exact = tree.nearest(q).unwrap().distance_sq <= 0.09;
+            assert_eq!(grid.any_within(q), exact, "{q:?}");
+            hits += exact as usize;
+        }
+        assert!(hits > 200 && hits < 3000, "{hits}");
+        let id = Pose::identity();
+        let a = apr_cloud::overlap_ratio(&queries, &pts, &id, 0.3).unwrap();
+        assert_eq!(grid.ratio(&queries, &id), a);
+        assert!(RadiusGrid::new(&pts, 0.0).is_err());
     }
 
     #[test]

@@ -154,6 +154,24 @@ impl PairList {
         Ok(())
     }
 
+    /// Every `step`-th pair (from the first), at most `max` of them, with a comment recording
+    /// it: the reference's reduction of the nuScenes training list, `files[::3][:1200]`
+    /// (method-spec §5.3). `step` 0 is treated as 1.
+    pub fn every_nth(&self, step: usize, max: usize) -> PairList {
+        let step = step.max(1);
+        let idx: Vec<usize> = (0..self.pairs.len()).step_by(step).take(max).collect();
+        let mut comments = self.comments.clone();
+        comments.push(format!("subset: every {step}-th pair, at most {max}"));
+        PairList {
+            comments,
+            pairs: idx.iter().map(|&i| self.pairs[i].clone()).collect(),
+            lines: idx
+                .iter()
+                .filter_map(|&i| self.lines.get(i).copied())
+                .collect(),
+        }
+    }
+
     /// The line a pair came from, for messages (`?` for built lists).
     pub fn line_of(&self, index: usize) -> String {
         self.lines
@@ -321,6 +339,23 @@ mod tests {
         assert_eq!(back.pairs, list.pairs);
         assert_eq!(back.comments, list.comments);
         assert_eq!(back.lines, vec![4, 5]);
+    }
+
+    #[test]
+    fn every_nth_is_the_reference_slice() {
+        let pairs: Vec<Pair> = (0..10)
+            .map(|i| Pair {
+                sequence: "s".into(),
+                t0: i,
+                t1: i + 1,
+            })
+            .collect();
+        let list = PairList::new(vec![], pairs);
+        let sub = list.every_nth(3, 1200);
+        let t0: Vec<u64> = sub.pairs.iter().map(|p| p.t0).collect();
+        assert_eq!(t0, [0, 3, 6, 9]); // files[::3]
+        assert_eq!(list.every_nth(3, 2).pairs.len(), 2); // [:2]
+        assert!(sub.comments[0].contains("every 3-th"));
     }
 
     #[test]
