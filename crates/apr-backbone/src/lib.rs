@@ -17,7 +17,7 @@
 //! kernels use MinkowskiEngine's layout and offset order, so converted FCGF weights load with
 //! `apr_sparse::checkpoint::load`.
 
-use apr_sparse::functional::{add, cat, l2_normalize, relu};
+use apr_sparse::functional::{add_relu, cat, l2_normalize, relu};
 use apr_sparse::{BatchNorm, BatchNormConfig, ConvSpec, SparseConv3d, SparseTensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
@@ -262,7 +262,7 @@ impl BasicBlock {
     pub fn forward(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
         let out = relu(&self.norm1.forward(&self.conv1.forward(x)?, train)?)?;
         let out = self.norm2.forward(&self.conv2.forward(&out)?, train)?;
-        Ok(relu(&add(&out, x)?)?)
+        Ok(add_relu(&out, x)?)
     }
 }
 

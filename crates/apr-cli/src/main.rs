@@ -30,6 +30,16 @@ enum Command {
     Aggregate(cmd::aggregate::Args),
     /// Convert nuScenes v1.0 tables and LIDAR_TOP sweeps into the KITTI-style layout of APR.
     ConvertNuscenes(cmd::convert_nuscenes::Args),
+    /// Train FCGF or FCGF+APR from an experiment config (runs/<name>/), or resume a run.
+    Train(cmd::train::Args),
+    /// Write per-voxel descriptors of a scan (.npy) with trained weights, and their coordinates.
+    Features(cmd::features::Args),
+    /// Time whole components on any scan (FCGF forward/backward), medians of repeats.
+    Bench(cmd::bench::Args),
+    /// Simulate LiDAR sequences in a procedural town (KITTI or nuScenes layout, seeded).
+    Synth(cmd::synth::Args),
+    /// Draw point clouds from above into a PNG (one colour per cloud, or by height).
+    View(cmd::view::Args),
 }
 
 fn main() {
@@ -48,6 +58,11 @@ fn main() {
         Command::Distill(a) => cmd::distill::run(a),
         Command::Aggregate(a) => cmd::aggregate::run(a),
         Command::ConvertNuscenes(a) => cmd::convert_nuscenes::run(a),
+        Command::Train(a) => cmd::train::run(a),
+        Command::Features(a) => cmd::features::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::View(a) => cmd::view::run(a),
     };
     if let Err(e) = result {
         // One line: the context chain joined by ": ".

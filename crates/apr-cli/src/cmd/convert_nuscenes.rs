@@ -3,7 +3,7 @@
 //! `apr_data::nuscenes`).
 //!
 //! ```text
-//! apr convert-nuscenes --nuscenes-root /data/nuscenes --version v1.0-test --split test --out /data/nuscenes-kitti
+//! apr convert-nuscenes --nuscenes-root /data/nuscenes --tables v1.0-test --split test --out /data/nuscenes-kitti
 //! ```
 
 use std::path::PathBuf;
@@ -20,7 +20,7 @@ pub struct Args {
     nuscenes_root: PathBuf,
     /// The table version folder (`v1.0-mini`, `v1.0-trainval`, `v1.0-test`).
     #[arg(long, default_value = "v1.0-mini")]
-    version: String,
+    tables: String,
     /// The split folder to write (`train`, `val`, `test`).
     #[arg(long, default_value = "test")]
     split: String,
@@ -34,8 +34,8 @@ pub struct Args {
 
 /// Converts and prints one line per log.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut logs = read_nuscenes_logs(&args.nuscenes_root, &args.version)
-        .with_context(|| format!("reading the {} tables", args.version))?;
+    let mut logs = read_nuscenes_logs(&args.nuscenes_root, &args.tables)
+        .with_context(|| format!("reading the {} tables", args.tables))?;
     if !args.logs.is_empty() {
         let unknown: Vec<&String> = args
             .logs
@@ -43,7 +43,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .filter(|l| !logs.iter().any(|x| &x.name == *l))
             .collect();
         if !unknown.is_empty() {
-            bail!("logs not in {}: {unknown:?}", args.version);
+            bail!("logs not in {}: {unknown:?}", args.tables);
         }
         logs.retain(|l| args.logs.contains(&l.name));
     }

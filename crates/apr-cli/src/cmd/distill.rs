@@ -110,6 +110,12 @@ pub struct Args {
     /// Overlap direction.
     #[arg(long, value_enum, default_value_t = Direction::Max)]
     overlap_direction: Direction,
+    /// Keep every N-th distilled pair (the reference's nuScenes training list: 3).
+    #[arg(long)]
+    every: Option<usize>,
+    /// Keep at most this many pairs after `--every` (the reference's nuScenes training list: 1200).
+    #[arg(long)]
+    max_pairs: Option<usize>,
     /// Output CSV (default: print to stdout).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -186,6 +192,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let rule = rule(&args)?;
     let mut list = distill_dataset(&ds, &sequences, &rule)?;
+    if args.every.is_some() || args.max_pairs.is_some() {
+        list = list.every_nth(
+            args.every.unwrap_or(1),
+            args.max_pairs.unwrap_or(usize::MAX),
+        );
+    }
     let num_candidates = list.pairs.len();
     if let Some(max_overlap) = args.max_overlap {
         let overlap = OverlapConfig {

@@ -1,8 +1,13 @@
 //! One module per `apr` subcommand.
 
 pub mod aggregate;
+pub mod bench;
 pub mod convert;
 pub mod convert_nuscenes;
 pub mod distill;
+pub mod features;
 pub mod info;
 pub mod register;
+pub mod synth;
+pub mod train;
+pub mod view;

@@ -1,0 +1,79 @@
+//! Training of FCGF and FCGF+APR: the experiment config, the loop, the optimiser, checkpoints
+//! and validation (Liu et al., *APR: Online Distant Point Cloud Registration through Aggregated
+//! Point Cloud Reconstruction*, IJCAI 2023, §3 "Loss Formulation" and §4 "Training Strategy";
+//! method-spec §3.4, §3.6, §3.7, §5.9–§5.11, §7).
+//!
+//! * [`ExperimentConfig`] (TOML, every section `deny_unknown_fields`, defaults = the paper's
+//!   FCGF+APR(a) on KITTI): `data`, `model`, `decoder`, `loss`, `optimiser`, `schedule`,
+//!   `evaluation`. Presets live in the workspace's `configs/`.
+//! * [`Trainer`] (`Trainer::new(config, TrainingData, checkpoint_dir)`, `run(&mut observer)`,
+//!   `Trainer::resume`): stages (pretrain [5, 20] m, finetune [5, d2] m from the weights only),
+//!   epochs of shuffled batches of pairs, per batch the encoder on both key frames,
+//!   the hardest-contrastive loss on positives within 1.5 voxels (0.45 m), and for APR the
+//!   decoder's `φ·N` points against each key frame's APC by Chamfer distance plus the offset
+//!   L2 (`L = L_ML + λ1·L_CD + λ2·L_L2`, paper Eq. 1–2), then SGD. Validation by
+//!   feature-match recall each epoch, best and last checkpoints.
+//! * [`Sgd`]: PyTorch's SGD (momentum 0.8, weight decay 1e-4 added to the gradient, buffer
+//!   `b = μ·b + g`, dampening 0, no Nesterov) over candle `Var`s; [`learning_rate`] the
+//!   `ExponentialLR(0.99)` per epoch.
+//! * [`checkpoint`]: safetensors written atomically (temporary file, `fsync`, rename), with
+//!   the config and the [`TrainingState`] in the metadata.
+//! * [`augment`]: FCGF_APR's augmentation with the unit bugs fixed by default and reproducible
+//!   by name (method-spec §5.15 quirks 1–3).
+//! * [`Encoder`]: descriptors of a scan from a checkpoint (`apr features`).
+//!
+//! # Determinism
+//! Every random draw comes from a ChaCha8 stream derived from the seed and the run's counters
+//! ([`rng`]); the weights are initialised through `apr_sparse::seeded_var_builder`; every
+//! reduction of a step has a fixed order. A run interrupted and resumed from its checkpoint
+//! reproduces the uninterrupted run's losses bit for bit on the CPU (tested).
+//!
+//! # Reference behaviour and options
+//! Defaults follow FCGF_APR's `scripts/train_apr_kitti.sh` except where its behaviour is a bug;
+//! each such place is a named option that reproduces it:
+//! * `data.augmentation.rotation_range_in_radians_read_as_degrees` (quirk 2, ±3.14° instead of
+//!   the intended ±180°);
+//! * `data.augmentation.scale_apc = false` (quirk 3: APC not scaled with its key frame);
+//! * `data.augmentation.scale_translation = false` (FCGF: ground-truth translation unscaled);
+//! * `evaluation.augment = true` (quirk 1: validation pairs rotated as training pairs);
+//! * `data.aggregate.crop_center = "key_centroid"` (quirk 1's effect on the APC crop).
+//!
+//! Pairs with fewer than `data.min_positive_pairs` positives (FCGF raises at 1000) and
+//! steps with a non-finite loss or gradient are skipped and counted, not fatal, until
+//! `schedule.max_nonfinite_steps`.
+//!
+//! Nothing here reads config files, walks folders or prints: the binary (`apr train`) opens
+//! the dataset, creates the run directory and writes metrics through an [`Observer`].
+
+mod error;
+
+pub mod augment;
+pub mod checkpoint;
+pub mod config;
+pub mod data;
+pub mod features;
+pub mod model;
+pub mod optim;
+pub mod rng;
+pub mod trainer;
+pub mod validate;
+
+pub use augment::{AugmentationConfig, RotationAxis};
+pub use checkpoint::{Checkpoint, EpochSums, TrainingState};
+pub use config::{
+    DataConfig, EvaluationConfig, ExperimentConfig, Method, ModelConfig, OptimiserConfig,
+    PairSelectionConfig, ScheduleConfig, StageConfig, StageInit,
+};
+pub use data::{
+    AugmentMode, FrameSample, NamedSource, PairRef, Sample, SampleOptions, SampleSource,
+    SharedSource, TrainingData, distill_pairs, pairs_from_list, prepare_sample,
+};
+pub use error::{Error, Result};
+pub use features::{Encoder, ScanFeatures};
+pub use model::{BatchLoss, Model};
+pub use optim::{Sgd, learning_rate};
+pub use trainer::{
+    EpochRecord, NoObserver, Observer, RunOutcome, SkipReason, StageInfo, StepOutcome, StepRecord,
+    StepTiming, Trainer, ValidationRecord, train_step,
+};
+pub use validate::{ValidationSummary, hit_ratio, nearest_features};

@@ -1,0 +1,280 @@
+//! End-to-end behaviour of the training loop on small synthetic sequences (apr-sim): learning,
+//! exact resume, atomic checkpoints under a simulated failure, non-finite steps.
+
+mod common;
+
+use std::path::Path;
+
+use apr_train::checkpoint::write_atomic_with;
+use apr_train::{
+    Checkpoint, EpochRecord, Method, Observer, RunOutcome, StepRecord, Trainer, ValidationRecord,
+};
+use candle_core::Tensor;
+
+/// Collects every record; stops after `stop_after` steps when set.
+#[derive(Default)]
+struct Recorder {
+    steps: Vec<StepRecord>,
+    validations: Vec<ValidationRecord>,
+    epochs: Vec<EpochRecord>,
+    stop_after: Option<usize>,
+}
+
+impl Observer for Recorder {
+    fn on_step(&mut self, r: &StepRecord) {
+        self.steps.push(r.clone());
+    }
+    fn on_validation(&mut self, r: &ValidationRecord) {
+        self.validations.push(r.clone());
+    }
+    fn on_epoch(&mut self, r: &EpochRecord) {
+        self.epochs.push(r.clone());
+    }
+    fn should_stop(&mut self) -> bool {
+        self.stop_after.is_some_and(|n| self.steps.len() >= n)
+    }
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+#[test]
+fn apr_training_lowers_the_loss_and_raises_feature_match_recall() {
+    let mut config = common::tiny_config(Method::Apr, 4);
+    config.data.max_pairs_per_epoch = Some(16);
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::new(config, common::data(), Some(dir.path().to_path_buf())).unwrap();
+    let mut rec = Recorder::default();
+    assert_eq!(t.run(&mut rec).unwrap(), RunOutcome::Finished);
+    let losses: Vec<f64> = rec
+        .steps
+        .iter()
+        .filter(|s| s.outcome.skipped.is_none())
+        .map(|s| s.outcome.loss.unwrap().total)
+        .collect();
+    assert!(losses.len() >= 24, "{} steps", losses.len());
+    let k = losses.len() / 4;
+    let (first, last) = (mean(&losses[..k]), mean(&losses[losses.len() - k..]));
+    assert!(last < first, "loss did not fall: {first} → {last}");
+    // The reconstruction terms are part of the loss.
+    assert!(
+        rec.steps
+            .iter()
+            .filter_map(|s| s.outcome.loss)
+            .all(|l| l.chamfer > 0.0)
+    );
+    let initial = &rec.validations[0];
+    assert_eq!(initial.epoch, 0, "validation before training");
+    let best = rec
+        .validations
+        .iter()
+        .map(|v| v.summary.feature_match_recall)
+        .fold(f64::MIN, f64::max);
+    assert!(
+        best > initial.summary.feature_match_recall,
+        "feature-match recall did not rise above {}: {:?}",
+        initial.summary.feature_match_recall,
+        rec.validations
+            .iter()
+            .map(|v| &v.summary)
+            .collect::<Vec<_>>()
+    );
+    assert!(
+        rec.validations.last().unwrap().summary.mean_hit_ratio > initial.summary.mean_hit_ratio
+    );
+    // Best, last, stage-last and the encoder export are on disk and load.
+    for f in ["last", "s-best", "s-last", "encoder"] {
+        let p = dir.path().join(format!("{f}.safetensors"));
+        let ck = Checkpoint::read(&p).unwrap();
+        assert_eq!(ck.config().name, "tiny");
+    }
+    let last = Checkpoint::read(&dir.path().join("last.safetensors")).unwrap();
+    assert!(last.state().unwrap().finished);
+    assert_eq!(rec.epochs.len(), 4);
+    assert!(rec.epochs.iter().any(|e| e.is_best));
+}
+
+/// Step records without the wall times (which differ between runs).
+fn comparable(steps: &[StepRecord]) -> Vec<StepRecord> {
+    steps
+        .iter()
+        .map(|s| {
+            let mut s = s.clone();
+            s.outcome.timing = Default::default();
+            s
+        })
+        .collect()
+}
+
+#[test]
+fn an_interrupted_and_resumed_run_takes_the_same_steps_bit_for_bit() {
+    let mut config = common::tiny_config(Method::Apr, 2);
+    config.data.max_pairs_per_epoch = Some(8);
+    let data = common::data();
+
+    let mut full = Recorder::default();
+    Trainer::new(config.clone(), data.clone(), None)
+        .unwrap()
+        .run(&mut full)
+        .unwrap();
+    assert_eq!(full.steps.len(), 8);
+
+    let dir = tempfile::tempdir().unwrap();
+    let ckdir = dir.path().to_path_buf();
+    let mut first = Recorder {
+        stop_after: Some(3),
+        ..Recorder::default()
+    };
+    let mut t = Trainer::new(config.clone(), data.clone(), Some(ckdir.clone())).unwrap();
+    assert_eq!(t.run(&mut first).unwrap(), RunOutcome::Stopped);
+    drop(t);
+    let last = ckdir.join("last.safetensors");
+    let state = Checkpoint::read(&last).unwrap().state().cloned().unwrap();
+    assert_eq!(
+        (state.epoch, state.step_in_epoch, state.global_step),
+        (0, 3, 3)
+    );
+    let mut second = Recorder::default();
+    let mut t = Trainer::resume(config.clone(), data.clone(), Some(ckdir.clone()), &last).unwrap();
+    assert_eq!(t.run(&mut second).unwrap(), RunOutcome::Finished);
+
+    let mut joined = first.steps.clone();
+    joined.extend(second.steps.clone());
+    assert_eq!(comparable(&joined), comparable(&full.steps));
+    // Losses equal to the bit (the comparison above is on f64 values; make it explicit).
+    for (a, b) in joined.iter().zip(&full.steps) {
+        let (la, lb) = (a.outcome.loss.unwrap(), b.outcome.loss.unwrap());
+        assert_eq!(la.total.to_bits(), lb.total.to_bits());
+        assert_eq!(a.outcome.grad_norm.to_bits(), b.outcome.grad_norm.to_bits());
+    }
+    assert!(first.epochs.is_empty());
+    assert_eq!(second.epochs, full.epochs);
+    // The final weights are identical too.
+    let w = |p: &Path| Checkpoint::read(p).unwrap();
+    let resumed = w(&ckdir.join("last.safetensors"));
+    let mut ref_run = Trainer::new(config, data, None).unwrap();
+    ref_run.run(&mut Recorder::default()).unwrap();
+    for (name, var) in ref_run.model().named_vars() {
+        let a: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = resumed.model_tensors()[&name]
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn a_crash_while_saving_leaves_the_previous_checkpoint_loadable() {
+    let mut config = common::tiny_config(Method::Fcgf, 1);
+    config.data.max_pairs_per_epoch = Some(6);
+    config.evaluation.validate_before_training = false;
+    let data = common::data();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = Trainer::new(config.clone(), data.clone(), Some(dir.path().to_path_buf())).unwrap();
+    let mut rec = Recorder {
+        stop_after: Some(1),
+        ..Recorder::default()
+    };
+    t.run(&mut rec).unwrap();
+    let last = dir.path().join("last.safetensors");
+    let before = std::fs::read(&last).unwrap();
+    // A newer save dies half-way through writing the file.
+    let newer = {
+        let mut rec = Recorder {
+            stop_after: Some(1),
+            ..Recorder::default()
+        };
+        let mut t2 = Trainer::resume(config.clone(), data.clone(), None, &last).unwrap();
+        t2.run(&mut rec).unwrap();
+        apr_train::checkpoint::training_bytes(
+            t2.config(),
+            t2.model(),
+            &apr_train::Sgd::new(&t2.config().optimiser),
+            t2.state(),
+        )
+        .unwrap()
+    };
+    assert_ne!(newer, before);
+    let e = write_atomic_with(&last, |w| {
+        w.write_all(&newer[..newer.len() / 2])?;
+        Err(std::io::Error::other("simulated power cut"))
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("simulated power cut"), "{e}");
+    assert_eq!(std::fs::read(&last).unwrap(), before);
+    // A temporary file a killed process left behind does not matter either.
+    std::fs::write(
+        dir.path().join(".last.safetensors.tmp999999"),
+        &newer[..100],
+    )
+    .unwrap();
+    let mut t3 = Trainer::resume(config, data, Some(dir.path().to_path_buf()), &last).unwrap();
+    assert_eq!(t3.state().global_step, 1);
+    assert_eq!(
+        t3.run(&mut Recorder::default()).unwrap(),
+        RunOutcome::Finished
+    );
+    // A torn file is refused with a message naming it.
+    let torn = dir.path().join("torn.safetensors");
+    std::fs::write(&torn, &newer[..newer.len() / 2]).unwrap();
+    let e = Checkpoint::read(&torn).unwrap_err().to_string();
+    assert!(e.contains("torn.safetensors"), "{e}");
+}
+
+#[test]
+fn non_finite_steps_are_skipped_counted_and_stop_the_run() {
+    let mut config = common::tiny_config(Method::Fcgf, 1);
+    config.evaluation.validate_before_training = false;
+    config.schedule.max_nonfinite_steps = 2;
+    let t0 = Trainer::new(config.clone(), common::data(), None).unwrap();
+    // Poison one weight: every forward pass gives NaN.
+    let (name, var) = t0
+        .model()
+        .trainable_vars()
+        .into_iter()
+        .find(|(n, _)| n.ends_with("final.kernel"))
+        .unwrap();
+    let nan = Tensor::full(f32::NAN, var.dims(), var.device()).unwrap();
+    var.set(&nan).unwrap();
+    let stats_before: Vec<Vec<f32>> = t0
+        .model()
+        .running_stats()
+        .iter()
+        .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+        .collect();
+    let mut t = t0;
+    let mut rec = Recorder::default();
+    let e = t.run(&mut rec).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(
+            e,
+            apr_train::Error::NonFiniteLimit {
+                count: 3,
+                limit: 2,
+                ..
+            }
+        ),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("max_nonfinite_steps") && msg.contains("stage `s`"),
+        "{msg}"
+    );
+    assert_eq!(rec.steps.len(), 3, "{name}");
+    assert!(rec.steps.iter().all(|s| s.outcome.skipped.is_some()));
+    // Skipped steps leave the running statistics as they were.
+    let stats_after: Vec<Vec<f32>> = t
+        .model()
+        .running_stats()
+        .iter()
+        .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
+        .collect();
+    assert_eq!(stats_before, stats_after);
+}
