@@ -6,6 +6,15 @@
 //! with seeded weights and prints the median wall time of a forward pass (evaluation mode,
 //! kernel maps built from scratch as for every new scan) and of a forward + backward pass
 //! (training mode, loss `Σ F ⊙ G`).
+//!
+//! `apr bench train-step SOURCE TARGET [--config FILE] [--gt FILE] [--source-apc FILE
+//! --target-apc FILE] [--repeats 5]` times one training step on a pair of scans, split as in
+//! `docs/PERFORMANCE.md`: data (augmentation, voxelization, positive pairs), forward (encoder on
+//! both key frames, decoder, losses), backward, optimiser. Without `--config` it is the issue's
+//! reference setting: FCGF ResUNetBN2C 32-d + APR(a) with the paper's defaults, batch 1.
+//! `--gt` holds `target_from_source` as 12 or 16 numbers (row-major 3 × 4 or 4 × 4; identity if
+//! absent). Without APC files each key frame stands in for its own APC (the step then costs
+//! slightly less than with a real 7-frame APC; the printout says so).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -27,6 +36,35 @@ pub struct Args {
 enum Target {
     /// Median forward and forward + backward time of the FCGF encoder on one scan.
     Fcgf(FcgfArgs),
+    /// Median time of one training step on a pair of scans, split into its parts.
+    TrainStep(TrainStepArgs),
+}
+
+/// Arguments of `apr bench train-step`.
+#[derive(Debug, clap::Args)]
+struct TrainStepArgs {
+    /// Source key frame (any point-cloud format).
+    source: PathBuf,
+    /// Target key frame.
+    target: PathBuf,
+    /// Experiment config (TOML, as for `apr train`); default: BN2C 32-d + APR(a), batch 1.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// `target_from_source`: a text file of 12 or 16 numbers (row-major); default identity.
+    #[arg(long)]
+    gt: Option<PathBuf>,
+    /// The source key frame's APC (APR only; default: the key frame itself).
+    #[arg(long, requires = "target_apc")]
+    source_apc: Option<PathBuf>,
+    /// The target key frame's APC.
+    #[arg(long, requires = "source_apc")]
+    target_apc: Option<PathBuf>,
+    /// Timed steps (after one warm-up step).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Worker threads (default: rayon's default).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// Arguments of `apr bench fcgf`.
@@ -62,7 +100,185 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .install(|| fcgf(a)),
             None => fcgf(a),
         },
+        Target::TrainStep(a) => match a.threads {
+            Some(n) => rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .context("building the thread pool")?
+                .install(|| train_step(a)),
+            None => train_step(a),
+        },
     }
+}
+
+fn read_pose(path: &std::path::Path) -> anyhow::Result<apr_cloud::Pose> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|t| {
+            t.parse::<f64>()
+                .with_context(|| format!("{}: `{t}` is not a number", path.display()))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    anyhow::ensure!(
+        v.len() == 12 || v.len() == 16,
+        "{}: {} numbers; a pose is 12 (3 × 4) or 16 (4 × 4)",
+        path.display(),
+        v.len()
+    );
+    let m = nalgebra::Matrix4::from_fn(|r, c| {
+        if r < 3 {
+            v[r * 4 + c]
+        } else if c == 3 {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    let rot = nalgebra::Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    let err = (rot.matrix() - m.fixed_view::<3, 3>(0, 0)).abs().max();
+    anyhow::ensure!(
+        err < 1e-4,
+        "{}: the 3 × 3 block is not a rotation (off by {err:.1e})",
+        path.display()
+    );
+    Ok(apr_cloud::Pose::from_parts(
+        nalgebra::Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
+    ))
+}
+
+fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
+    use apr_train::{
+        AugmentMode, ExperimentConfig, Model, PairRef, SampleOptions, Sgd, learning_rate,
+        prepare_sample, rng,
+    };
+    anyhow::ensure!(a.repeats > 0, "--repeats must be at least 1");
+    let config = match &a.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let c = ExperimentConfig::from_toml_str(&text, &p.display().to_string())?;
+            c.validate()?;
+            c
+        }
+        None => {
+            let mut c = ExperimentConfig::default();
+            c.model.encoder = FcgfConfig::preset(Preset::ResUNetBN2C, 32);
+            c.schedule.batch_size = 1;
+            c
+        }
+    };
+    let read =
+        |p: &PathBuf| apr_cloud::io::read(p).with_context(|| format!("reading {}", p.display()));
+    let (source, target) = (read(&a.source)?, read(&a.target)?);
+    let gt = match &a.gt {
+        Some(p) => read_pose(p)?,
+        None => apr_cloud::Pose::identity(),
+    };
+    let apcs = match (&a.source_apc, &a.target_apc) {
+        (Some(s), Some(t)) => Some((read(s)?, read(t)?)),
+        _ => None,
+    };
+    let options = SampleOptions {
+        voxel_size: config.data.voxel_size,
+        max_range: config.data.max_range,
+        positive_radius: config.positive_radius(),
+        augmentation: config.data.augmentation.clone(),
+    };
+    let pair = PairRef {
+        sequence: 0,
+        t0: 0,
+        t1: 1,
+    };
+    let apr = config.is_apr();
+    let draw = |i: u64| -> anyhow::Result<(apr_train::Sample, Duration)> {
+        let mut r = rng::stream(config.seed, rng::Purpose::Augment, &[i]);
+        let t = Instant::now();
+        let apc_refs = if apr {
+            Some(match &apcs {
+                Some((s, t)) => (s, t),
+                None => (&source, &target),
+            })
+        } else {
+            None
+        };
+        let s = prepare_sample(
+            pair,
+            &source,
+            &target,
+            apc_refs,
+            &gt,
+            &options,
+            AugmentMode::Train,
+            Some(&mut r),
+        )?;
+        Ok((s, t.elapsed()))
+    };
+    let model = Model::new(&config, &Device::Cpu)?;
+    let mut opt = Sgd::new(&config.optimiser);
+    let lr = learning_rate(&config.optimiser, 0);
+    let mut parts: [Vec<f64>; 5] = Default::default();
+    let mut first = None;
+    for i in 0..=a.repeats {
+        let (s, data) = draw(i as u64)?;
+        let mut r = rng::stream(config.seed, rng::Purpose::Loss, &[i as u64]);
+        let out = apr_train::train_step(
+            &model,
+            &mut opt,
+            std::slice::from_ref(&s),
+            &config,
+            lr,
+            &mut r,
+        )?;
+        if i == 0 {
+            first = Some((
+                s.source.coords.len(),
+                s.target.coords.len(),
+                s.positives.len(),
+            ));
+            continue; // warm-up
+        }
+        let t = &out.timing;
+        let data = data.as_secs_f64();
+        for (k, v) in [
+            data,
+            t.forward,
+            t.backward,
+            t.optimiser,
+            data + t.forward + t.backward + t.optimiser,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            parts[k].push(v);
+        }
+    }
+    let (ns, nt, np) = first.expect("one warm-up step ran");
+    println!(
+        "{} + {}: {ns} + {nt} voxels at {} m, {np} positive pairs; {:?} ({} encoder parameters){}; {} threads; {} repeats",
+        a.source.display(),
+        a.target.display(),
+        config.data.voxel_size,
+        config.model.method,
+        config.model.encoder.num_parameters(),
+        match (apr, apcs.is_some()) {
+            (true, true) => " + decoder, APCs from files",
+            (true, false) => " + decoder, each key frame as its own APC",
+            _ => "",
+        },
+        rayon::current_num_threads(),
+        a.repeats
+    );
+    for (name, v) in ["data", "forward", "backward", "optimiser", "step (all)"]
+        .iter()
+        .zip(parts.iter_mut())
+    {
+        v.sort_by(f64::total_cmp);
+        println!("{name:<12} median {:8.1} ms", v[v.len() / 2] * 1e3);
+    }
+    Ok(())
 }
 
 fn median(mut t: Vec<Duration>) -> Duration {
