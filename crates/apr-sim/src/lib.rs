@@ -10,7 +10,8 @@
 //!   nuScenes) → [`Simulation::new`]`(config, seed, num_frames)` → [`Simulation::scan`]`(i)`
 //!   gives a [`Scan`] (a `PointCloud` with intensity, ring and labels) and
 //!   [`Simulation::lidar_pose`]`(i)` its `world_from_lidar` ([`apr_cloud::Pose`], `f64`).
-//! * [`output::write_kitti_sequence`] and [`output::write_nuscenes_log`] write the layouts
+//! * [`output::write_kitti_sequence`] (or [`output::write_kitti_frames`] for a subset of the
+//!   scans) and [`output::write_nuscenes_log`] write the layouts
 //!   below; [`kitti`] reads them back. [`bev`] draws clouds from above as PNG. [`stats`]
 //!   computes the realism figures compared with real KITTI in `docs/RESULTS.md`.
 //!

@@ -63,9 +63,15 @@ fn create_dir(path: &Path) -> Result<()> {
     std::fs::create_dir_all(path).map_err(|e| Error::io(path, e))
 }
 
-/// Simulates every frame of `sim` and writes frame `i`'s cloud to `velodyne/%06d.bin` and
-/// its labels to `labels/%06d.label` under `dir`, calling `progress(i)` after each frame.
-fn write_frames(sim: &Simulation, dir: &Path, mut progress: impl FnMut(usize)) -> Result<usize> {
+/// Simulates the frames `frames` of `sim` (in that order) and writes frame `i`'s cloud to
+/// `velodyne/%06d.bin` and its labels to `labels/%06d.label` under `dir`, calling
+/// `progress(i)` after each frame.
+fn write_frames(
+    sim: &Simulation,
+    dir: &Path,
+    frames: &[usize],
+    mut progress: impl FnMut(usize),
+) -> Result<usize> {
     let velodyne = dir.join("velodyne");
     let labels = dir.join("labels");
     create_dir(&velodyne)?;
@@ -85,7 +91,7 @@ fn write_frames(sim: &Simulation, dir: &Path, mut progress: impl FnMut(usize)) -
         });
         let mut num_points = 0;
         let mut result = Ok(());
-        for i in 0..sim.num_frames() {
+        for &i in frames {
             let scan = match sim.scan(i) {
                 Ok(s) => s,
                 Err(e) => {
@@ -114,6 +120,33 @@ pub fn write_kitti_sequence(
     sim: &Simulation,
     progress: impl FnMut(usize),
 ) -> Result<SequenceSummary> {
+    let all: Vec<usize> = (0..sim.num_frames()).collect();
+    write_kitti_frames(root, index, sim, &all, progress)
+}
+
+/// As [`write_kitti_sequence`], but simulates and writes only the scans of `frames` (sorted,
+/// duplicates removed); `poses.txt`, `times.txt` and `sim.toml` still cover every frame, so the
+/// KITTI readers (which look poses up by frame number) open the partial sequence unchanged,
+/// and each written scan is byte-identical to the full sequence's. For evaluations that need
+/// a few frames of a long drive (`apr demo`).
+pub fn write_kitti_frames(
+    root: &Path,
+    index: usize,
+    sim: &Simulation,
+    frames: &[usize],
+    progress: impl FnMut(usize),
+) -> Result<SequenceSummary> {
+    let mut frames = frames.to_vec();
+    frames.sort_unstable();
+    frames.dedup();
+    if let Some(&last) = frames.last()
+        && last >= sim.num_frames()
+    {
+        return Err(Error::FrameOutOfRange {
+            frame: last,
+            num_frames: sim.num_frames(),
+        });
+    }
     let dir = root.join("sequences").join(format!("{index:02}"));
     create_dir(&dir)?;
     let tr = kitti::velo_to_cam();
@@ -132,10 +165,10 @@ pub fn write_kitti_sequence(
         &dir.join("sim.toml"),
         metadata_text(sim, "kitti")?.as_bytes(),
     )?;
-    let num_points = write_frames(sim, &dir, progress)?;
+    let num_points = write_frames(sim, &dir, &frames, progress)?;
     Ok(SequenceSummary {
         dir,
-        num_frames: sim.num_frames(),
+        num_frames: frames.len(),
         num_points,
     })
 }
@@ -178,7 +211,8 @@ pub fn write_nuscenes_log(
         &dir.join("sim.toml"),
         metadata_text(sim, "nuscenes")?.as_bytes(),
     )?;
-    let num_points = write_frames(sim, &dir, progress)?;
+    let all: Vec<usize> = (0..sim.num_frames()).collect();
+    let num_points = write_frames(sim, &dir, &all, progress)?;
     Ok(SequenceSummary {
         dir,
         num_frames: sim.num_frames(),

@@ -109,3 +109,41 @@ fn nuscenes_layout_has_npy_poses_and_byte_intensities() {
         "a split that leaves the root is rejected"
     );
 }
+
+#[test]
+fn a_frame_subset_writes_the_same_scans_and_every_pose() {
+    let full = tempfile::tempdir().unwrap();
+    let part = tempfile::tempdir().unwrap();
+    let sim = Simulation::new(&common::light_config(), 9, 6).unwrap();
+    write_kitti_sequence(full.path(), 2, &sim, |_| {}).unwrap();
+    let mut seen = Vec::new();
+    let summary =
+        apr_sim::output::write_kitti_frames(part.path(), 2, &sim, &[4, 1, 4], |i| seen.push(i))
+            .unwrap();
+    assert_eq!(seen, vec![1, 4]);
+    assert_eq!(summary.num_frames, 2);
+    let (f, p) = (
+        full.path().join("sequences/02"),
+        part.path().join("sequences/02"),
+    );
+    for file in ["poses.txt", "calib.txt", "times.txt", "sim.toml"] {
+        assert_eq!(
+            std::fs::read(f.join(file)).unwrap(),
+            std::fs::read(p.join(file)).unwrap(),
+            "{file}"
+        );
+    }
+    for i in 0..6 {
+        let name = format!("velodyne/{i:06}.bin");
+        if i == 1 || i == 4 {
+            assert_eq!(
+                std::fs::read(f.join(&name)).unwrap(),
+                std::fs::read(p.join(&name)).unwrap()
+            );
+        } else {
+            assert!(!p.join(&name).exists(), "{name}");
+        }
+    }
+    let e = apr_sim::output::write_kitti_frames(part.path(), 2, &sim, &[6], |_| {}).unwrap_err();
+    assert!(e.to_string().contains('6'), "{e}");
+}
