@@ -120,6 +120,9 @@ pub enum Error {
     /// An error of the encoder.
     #[error(transparent)]
     Backbone(#[from] apr_backbone::Error),
+    /// An error of registration (matching, RANSAC, ICP, FPFH) during evaluation.
+    #[error(transparent)]
+    Register(#[from] apr_register::Error),
     /// An error of the decoder or a loss.
     #[error(transparent)]
     Decoder(#[from] apr_decoder::Error),

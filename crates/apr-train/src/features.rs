@@ -47,6 +47,19 @@ impl Encoder {
         })
     }
 
+    /// The encoder of `config` with its seeded initial weights (`Model::new`: the weights a
+    /// run of `config` starts training from), not trained: the floor any trained encoder of
+    /// the same config must beat.
+    pub fn random(config: &ExperimentConfig) -> Result<Encoder> {
+        let mut c = config.clone();
+        c.model.method = Method::Fcgf;
+        let model = Model::new(&c, &Device::Cpu)?;
+        Ok(Encoder {
+            model,
+            config: config.clone(),
+        })
+    }
+
     /// The experiment config of the checkpoint.
     pub fn config(&self) -> &ExperimentConfig {
         &self.config

@@ -20,7 +20,12 @@
 //!   the config and the [`TrainingState`] in the metadata.
 //! * [`augment`]: FCGF_APR's augmentation with the unit bugs fixed by default and reproducible
 //!   by name (method-spec §5.15 quirks 1–3).
-//! * [`Encoder`]: descriptors of a scan from a checkpoint (`apr features`).
+//! * [`Encoder`]: descriptors of a scan from a checkpoint (`apr features`), or of the seeded
+//!   initial weights of a config ([`Encoder::random`]).
+//! * [`eval`]: registration evaluation of encoders (and FPFH, the built-in baseline) on pair
+//!   lists: RANSAC with the reference settings, RRE / RTE / RR under the loose, normal and
+//!   strict criteria, the paper's Table 1 and Table 3, per-pair CSV, JSON and Markdown
+//!   (`apr eval`, `apr demo`; usage below).
 //!
 //! # Determinism
 //! Every random draw comes from a ChaCha8 stream derived from the seed and the run's counters
@@ -42,8 +47,23 @@
 //! steps with a non-finite loss or gradient are skipped and counted, not fatal, until
 //! `schedule.max_nonfinite_steps`.
 //!
-//! Nothing here reads config files, walks folders or prints: the binary (`apr train`) opens
-//! the dataset, creates the run directory and writes metrics through an [`Observer`].
+//! # Evaluation
+//! ```text
+//! apr eval --run runs/fcgf-synth --pairs test_5_50.csv --dataset data/synth      # FPFH + FCGF
+//! apr eval --weights FCGF=models/fcgf-synth.safetensors \
+//!          --weights FCGF+APR(a)=models/fcgf-apr-a-synth.safetensors \
+//!          --dataset data/synth --sequences 05,06 --range 5,50 --ransac-iterations 100000
+//! apr demo            # no dataset needed: simulates, distils, evaluates, writes the plots
+//! ```
+//! [`eval::evaluate`] takes the methods, a pair list, a [`eval::PairSource`] that loads
+//! ground truths and frames, and an [`eval::EvalConfig`] (RANSAC budget, the 5000-point
+//! sampling mode, ICP, distance bins); it returns an [`eval::EvalReport`] whose records count
+//! every pair, failures included. The binary writes `results.csv`, `report.md`,
+//! `report.json` and the PNG plots.
+//!
+//! Nothing here reads config files, walks folders or prints: the binary (`apr train`,
+//! `apr eval`) opens the dataset, creates the run directory and writes metrics through an
+//! [`Observer`] / [`eval::EvalObserver`].
 
 mod error;
 
@@ -51,6 +71,7 @@ pub mod augment;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod eval;
 pub mod features;
 pub mod model;
 pub mod optim;

@@ -21,6 +21,8 @@ pub enum Purpose {
     /// The points sampled from a validation pair: (stage, pair) — the same every epoch, as
     /// FCGF resets its validation loader's seed.
     Validation = 5,
+    /// The point sampling and RANSAC of one evaluation pair: (sequence hash, t0, t1, role).
+    Evaluation = 6,
 }
 
 fn splitmix64(mut z: u64) -> u64 {

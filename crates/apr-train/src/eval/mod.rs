@@ -1,0 +1,672 @@
+//! Registration evaluation of descriptors on pair lists: the protocol of APR's testers
+//! (method-spec §5.13) with FPFH as a built-in baseline, and the tables of the paper
+//! (Table 1: RRE / RTE / RR under the loose, normal and strict criteria; Table 3: RR per
+//! distance bin under the normal criterion).
+//!
+//! Per pair and method ([`register_pair`] for two loose scans):
+//! 1. each key frame is voxelized as in training (`floor(p / v)`, the first raw point of each
+//!    voxel, 0.3 m) and described: a learned [`Encoder`] gives its descriptors of every voxel
+//!    (`data.max_range` applied as in training); [`MethodKind::Fpfh`] gives 33-D FPFH of the
+//!    same voxel points (normals 0.6 m / 30, FPFH 1.5 m / 100);
+//! 2. optionally `sample_points` voxels of each cloud are drawn (FCGF_APR `test_fcgf.py`'s
+//!    5000 random points; the default keeps every voxel, as `test_apr.py`);
+//! 3. source → target nearest neighbours in feature space and RANSAC with
+//!    [`apr_register::RansacConfig`] (default: the reference's 0.3 m, `ransac_n` 4,
+//!    EdgeLength 0.9 + Distance 0.3 m, no mutual filter, confidence 1, 4 000 000 iterations);
+//! 4. optionally ICP on the voxel points (point-to-plane needs target normals, estimated with
+//!    the FPFH normal settings when the method has none);
+//! 5. RRE / RTE against the ground truth and the verdict under each named criterion.
+//!
+//! FPFH goes through the same voxels, matching and RANSAC as the learned descriptors, so the
+//! tables compare descriptors and nothing else (this differs from `apr register`'s FPFH
+//! recipe, which is Open3D's tutorial: centroid voxels, mutual filter, `ransac_n` 3, 0.6 m).
+//!
+//! **No pair is dropped.** A pair whose ground truth or frames fail to load, whose
+//! descriptors fail, or for which RANSAC finds no hypothesis passing the checkers is a
+//! [`PairRecord`] with that [`PairStatus`], no estimate and infinite errors: it counts in
+//! every denominator as a failure. (The reference testers skip such pairs, which inflates
+//! recall: method-spec §5.15 quirk 12.)
+//!
+//! The driver [`evaluate`] reads pairs through a [`PairSource`] (the caller opens datasets or
+//! simulations) and reports each record to an [`EvalObserver`] (progress); it prints nothing
+//! and touches no file. [`report`] aggregates records into [`EvalReport`] and renders CSV,
+//! JSON and Markdown, and parses them back.
+//!
+//! **Determinism.** RANSAC and the point sampling draw from streams derived from the seeds in
+//! [`EvalConfig`] and the pair's identity (sequence, t0, t1), so a pair's result does not depend
+//! on the list it is evaluated in, its position there, or the thread count.
+
+pub mod report;
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use apr_cloud::{PointCloud, Pose};
+use apr_data::Pair;
+use apr_register::{
+    FeatureView, FpfhConfig, IcpConfig, IcpMethod, NormalConfig, PoseError, RansacConfig,
+    Registration, SuccessCriterion,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::features::Encoder;
+use crate::rng::{Purpose, derive};
+use crate::{Error, Result};
+
+pub use report::{
+    BinSummary, CriterionSummary, EvalReport, MarkdownTable, MethodSummary, NamedCriterion,
+    parse_markdown_tables, parse_records_csv, records_csv, summarize,
+};
+
+/// FPFH descriptors of the voxel points (the built-in baseline).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FpfhMethodConfig {
+    /// Voxel edge [m]. Default 0.3 (the learned encoders' `data.voxel_size`).
+    pub voxel_size: f32,
+    /// Normal estimation. Default 0.6 m / 30 (2 × voxel, Open3D's FPFH recipe).
+    pub normals: NormalConfig,
+    /// FPFH. Default 1.5 m / 100 (5 × voxel).
+    pub fpfh: FpfhConfig,
+}
+
+impl Default for FpfhMethodConfig {
+    fn default() -> Self {
+        FpfhMethodConfig {
+            voxel_size: 0.3,
+            normals: NormalConfig::default(),
+            fpfh: FpfhConfig::default(),
+        }
+    }
+}
+
+/// How a method describes a scan.
+#[derive(Debug, Clone)]
+pub enum MethodKind {
+    /// FPFH of the voxel points.
+    Fpfh(FpfhMethodConfig),
+    /// A learned encoder (trained, or a seeded initialisation: [`Encoder::random`]).
+    Encoder(Box<Encoder>),
+}
+
+/// A named descriptor method; the name labels its rows in every table.
+#[derive(Debug, Clone)]
+pub struct EvalMethod {
+    /// Row label (`FPFH`, `FCGF`, `FCGF+APR(a)`, …).
+    pub name: String,
+    /// What computes the descriptors.
+    pub kind: MethodKind,
+}
+
+/// The descriptors of one scan, row-aligned with its voxel points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Described {
+    /// Representative point of each voxel [m].
+    pub points: Vec<[f32; 3]>,
+    /// Descriptors, `dim` per voxel, row-major.
+    pub features: Vec<f32>,
+    /// Descriptor dimension.
+    pub dim: usize,
+    /// Unit normals of the voxel points, when the method computed them (FPFH).
+    pub normals: Option<Vec<[f32; 3]>>,
+    /// Points of the raw scan.
+    pub num_input_points: usize,
+    /// Wall time of voxelization and description [s].
+    pub seconds: f64,
+}
+
+impl EvalMethod {
+    /// FPFH with the default settings, named `FPFH`.
+    pub fn fpfh() -> EvalMethod {
+        EvalMethod {
+            name: "FPFH".to_string(),
+            kind: MethodKind::Fpfh(FpfhMethodConfig::default()),
+        }
+    }
+
+    /// A learned encoder under `name`.
+    pub fn encoder(name: impl Into<String>, encoder: Encoder) -> EvalMethod {
+        EvalMethod {
+            name: name.into(),
+            kind: MethodKind::Encoder(Box::new(encoder)),
+        }
+    }
+
+    /// Voxelizes and describes `cloud` (module docs, step 1).
+    pub fn describe(&self, cloud: &PointCloud) -> Result<Described> {
+        let t = Instant::now();
+        let mut d = match &self.kind {
+            MethodKind::Encoder(enc) => {
+                let f = enc.features(cloud)?;
+                Described {
+                    points: f.points,
+                    features: f.features,
+                    dim: f.dim,
+                    normals: None,
+                    num_input_points: cloud.len(),
+                    seconds: 0.0,
+                }
+            }
+            MethodKind::Fpfh(cfg) => {
+                let q = apr_cloud::voxel::quantize(cloud.positions(), cfg.voxel_size)?;
+                let points: Vec<[f32; 3]> = q
+                    .indices
+                    .iter()
+                    .map(|&i| cloud.positions()[i as usize])
+                    .collect();
+                let (normals, features) = if points.is_empty() {
+                    (Vec::new(), Vec::new())
+                } else {
+                    let (n, f) =
+                        apr_register::compute_normals_and_fpfh(&points, &cfg.normals, &cfg.fpfh)?;
+                    (n, f.as_slice().to_vec())
+                };
+                Described {
+                    points,
+                    features,
+                    dim: apr_register::FPFH_DIM,
+                    normals: Some(normals),
+                    num_input_points: cloud.len(),
+                    seconds: 0.0,
+                }
+            }
+        };
+        d.seconds = t.elapsed().as_secs_f64();
+        Ok(d)
+    }
+}
+
+/// Settings of an evaluation. `Default` is the reference protocol of FCGF_APR `test_apr.py`
+/// (method-spec §5.13) without ICP, over the paper's distance bins.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// RANSAC (default: the reference, 4 000 000 iterations; `max_iterations` is the
+    /// iteration budget). Its seed is mixed with each pair's identity.
+    pub ransac: RansacConfig,
+    /// Voxels drawn from each cloud before matching [points]; `None` keeps all (`test_apr.py`),
+    /// `Some(5000)` is `test_fcgf.py`'s sampling mode.
+    pub sample_points: Option<usize>,
+    /// Seed of the point sampling (mixed with each pair's identity).
+    pub sample_seed: u64,
+    /// ICP refinement of the RANSAC estimate on the voxel points; `None` skips it (the
+    /// reference).
+    pub icp: Option<IcpConfig>,
+    /// Normals for point-to-plane ICP when the method has none.
+    pub icp_normals: NormalConfig,
+    /// Distance bins of Table 3 [m]: a pair belongs to the first bin with `d1 ≤ d ≤ d2`.
+    /// Default the paper's [5, 10], [10, 20], [20, 30], [30, 40], [40, 50].
+    pub bins: Vec<[f64; 2]>,
+    /// The criterion of Table 3 (the paper: normal).
+    pub bin_criterion: NamedCriterion,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            ransac: RansacConfig::default(),
+            sample_points: None,
+            sample_seed: 0,
+            icp: None,
+            icp_normals: NormalConfig::default(),
+            bins: vec![
+                [5.0, 10.0],
+                [10.0, 20.0],
+                [20.0, 30.0],
+                [30.0, 40.0],
+                [40.0, 50.0],
+            ],
+            bin_criterion: NamedCriterion::Normal,
+        }
+    }
+}
+
+impl EvalConfig {
+    /// Checks every field (errors name the field).
+    pub fn validate(&self) -> Result<()> {
+        self.ransac
+            .validate()
+            .map_err(|e| Error::config("ransac", "", e.to_string()))?;
+        if let Some(icp) = &self.icp {
+            icp.validate()
+                .map_err(|e| Error::config("icp", "", e.to_string()))?;
+        }
+        if self.sample_points == Some(0) {
+            return Err(Error::config(
+                "sample_points",
+                0,
+                "must be at least 1 (or absent to keep every voxel)",
+            ));
+        }
+        for (i, b) in self.bins.iter().enumerate() {
+            if !(b[0].is_finite() && b[1].is_finite() && 0.0 <= b[0] && b[0] < b[1]) {
+                return Err(Error::config(
+                    format!("bins[{i}]"),
+                    format!("[{}, {}]", b[0], b[1]),
+                    "must be finite with 0 <= d1 < d2 [m]",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What [`register_pair`] produced.
+#[derive(Debug, Clone)]
+pub struct PairRegistration {
+    /// The final estimate `target_from_source` (ICP's when it ran).
+    pub estimate: Pose,
+    /// RANSAC's result.
+    pub ransac: Registration,
+    /// ICP's result, when it ran.
+    pub icp: Option<Registration>,
+    /// Voxels of each cloud that entered matching (after sampling).
+    pub num_matched_points: [usize; 2],
+    /// Wall time of matching, RANSAC and ICP [s].
+    pub seconds: f64,
+}
+
+/// Why a pair has no estimate, or that it has one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PairStatus {
+    /// RANSAC (and ICP) produced an estimate; the verdicts say whether it is right.
+    Registered,
+    /// The ground truth or a frame could not be loaded.
+    LoadFailed,
+    /// The descriptors could not be computed (e.g. an empty scan).
+    FeaturesFailed,
+    /// Matching or RANSAC failed (e.g. no hypothesis passed the checkers).
+    RegistrationFailed,
+}
+
+impl PairStatus {
+    /// The CSV spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            PairStatus::Registered => "registered",
+            PairStatus::LoadFailed => "load_failed",
+            PairStatus::FeaturesFailed => "features_failed",
+            PairStatus::RegistrationFailed => "registration_failed",
+        }
+    }
+
+    /// Parses [`PairStatus::name`].
+    pub fn from_name(s: &str) -> Option<PairStatus> {
+        [
+            PairStatus::Registered,
+            PairStatus::LoadFailed,
+            PairStatus::FeaturesFailed,
+            PairStatus::RegistrationFailed,
+        ]
+        .into_iter()
+        .find(|p| p.name() == s)
+    }
+}
+
+/// The result of one method on one pair. Fields that a failure leaves unknown are `None`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PairRecord {
+    /// The method's name.
+    pub method: String,
+    /// Sequence name, as the pair list spells it.
+    pub sequence: String,
+    /// Source frame id.
+    pub t0: u64,
+    /// Target frame id.
+    pub t1: u64,
+    /// Distance between the two LiDAR centres, `‖t_gt‖` [m] (`None` when the ground truth
+    /// failed to load).
+    pub distance_m: Option<f64>,
+    /// Outcome.
+    pub status: PairStatus,
+    /// The error message of a failure.
+    pub message: Option<String>,
+    /// RRE [deg] (`None` without an estimate, which counts as infinite).
+    pub rre_deg: Option<f64>,
+    /// RTE [m].
+    pub rte_m: Option<f64>,
+    /// Verdict under the loose criterion (5°, 2 m).
+    pub loose: bool,
+    /// Verdict under the normal criterion (1.5°, 0.6 m).
+    pub normal: bool,
+    /// Verdict under the strict criterion (0.5°, 0.3 m).
+    pub strict: bool,
+    /// Voxels of the source scan.
+    pub num_source_voxels: Option<usize>,
+    /// Voxels of the target scan.
+    pub num_target_voxels: Option<usize>,
+    /// Putative correspondences RANSAC scored.
+    pub num_correspondences: Option<usize>,
+    /// RANSAC inliers of the best hypothesis.
+    pub num_inliers: Option<usize>,
+    /// RANSAC hypotheses drawn.
+    pub ransac_iterations: Option<usize>,
+    /// Frames whose descriptors this record computed (0–2; descriptors of a frame shared with
+    /// an earlier pair are reused).
+    pub frames_described: usize,
+    /// Wall time of those descriptors [s].
+    pub features_s: f64,
+    /// Wall time of matching, RANSAC and ICP [s].
+    pub registration_s: f64,
+    /// The estimate `target_from_source`, row-major 3 × 4.
+    pub estimate: Option<[[f64; 4]; 3]>,
+}
+
+impl PairRecord {
+    /// The pose error, [`PoseError::NO_ESTIMATE`] without an estimate.
+    pub fn pose_error(&self) -> PoseError {
+        match (self.rre_deg, self.rte_m) {
+            (Some(rre_deg), Some(rte_m)) => PoseError { rre_deg, rte_m },
+            _ => PoseError::NO_ESTIMATE,
+        }
+    }
+
+    /// Whether the criterion accepts the pair.
+    pub fn accepted(&self, criterion: &SuccessCriterion) -> bool {
+        criterion.accepts(&self.pose_error())
+    }
+
+    /// The estimate as a pose.
+    pub fn estimate_pose(&self) -> Option<Pose> {
+        self.estimate.as_ref().map(apr_cloud::pose_from_rows)
+    }
+
+    /// The pair this record is about.
+    pub fn pair(&self) -> Pair {
+        Pair {
+            sequence: self.sequence.clone(),
+            t0: self.t0,
+            t1: self.t1,
+        }
+    }
+
+    fn failed(method: &str, pair: &Pair, distance_m: Option<f64>, status: PairStatus) -> Self {
+        PairRecord {
+            method: method.to_string(),
+            sequence: pair.sequence.clone(),
+            t0: pair.t0,
+            t1: pair.t1,
+            distance_m,
+            status,
+            message: None,
+            rre_deg: None,
+            rte_m: None,
+            loose: false,
+            normal: false,
+            strict: false,
+            num_source_voxels: None,
+            num_target_voxels: None,
+            num_correspondences: None,
+            num_inliers: None,
+            ransac_iterations: None,
+            frames_described: 0,
+            features_s: 0.0,
+            registration_s: 0.0,
+            estimate: None,
+        }
+    }
+}
+
+/// A stream key of a pair's identity (sequence, t0, t1).
+fn pair_key(seed: u64, pair: &Pair, role: u64) -> u64 {
+    // FNV-1a over the name: stable across runs and platforms.
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in pair.sequence.as_bytes() {
+        h = (h ^ *b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    derive(seed, Purpose::Evaluation, &[h, pair.t0, pair.t1, role])
+}
+
+/// Matching, RANSAC and optional ICP of two described scans (module docs, steps 2–4). `pair`
+/// keys the random streams.
+pub fn register_described(
+    source: &Described,
+    target: &Described,
+    pair: &Pair,
+    cfg: &EvalConfig,
+) -> Result<PairRegistration> {
+    let t = Instant::now();
+    let pick = |d: &Described, role: u64| -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
+        match cfg.sample_points {
+            Some(n) if !d.points.is_empty() => {
+                let idx = apr_register::sample_uniform(
+                    d.points.len(),
+                    n,
+                    pair_key(cfg.sample_seed, pair, role),
+                )?;
+                let pts = idx.iter().map(|&i| d.points[i]).collect();
+                let mut f = Vec::with_capacity(idx.len() * d.dim);
+                for &i in &idx {
+                    f.extend_from_slice(&d.features[i * d.dim..(i + 1) * d.dim]);
+                }
+                Ok((pts, f))
+            }
+            _ => Ok((d.points.clone(), d.features.clone())),
+        }
+    };
+    let (sp, sf) = pick(source, 0)?;
+    let (tp, tf) = pick(target, 1)?;
+    let sv = FeatureView::new(&sf, source.dim)?;
+    let tv = FeatureView::new(&tf, target.dim)?;
+    let mut ransac_cfg = cfg.ransac;
+    ransac_cfg.seed = pair_key(cfg.ransac.seed, pair, 2);
+    let ransac = apr_register::ransac_from_features(&sp, &tp, sv, tv, &ransac_cfg)?;
+    let mut estimate = ransac.target_from_source;
+    let mut icp_reg = None;
+    if let Some(icp_cfg) = &cfg.icp {
+        let src = PointCloud::new(source.points.clone());
+        let mut tgt = PointCloud::new(target.points.clone());
+        if icp_cfg.method == IcpMethod::PointToPlane {
+            let normals = match &target.normals {
+                Some(n) => n.clone(),
+                None => apr_register::compute_normals(&target.points, &cfg.icp_normals)?,
+            };
+            tgt.set_normals(Some(normals))?;
+        }
+        let r = apr_register::icp(&src, &tgt, &estimate, icp_cfg)?;
+        estimate = r.target_from_source;
+        icp_reg = Some(r);
+    }
+    Ok(PairRegistration {
+        estimate,
+        ransac,
+        icp: icp_reg,
+        num_matched_points: [sp.len(), tp.len()],
+        seconds: t.elapsed().as_secs_f64(),
+    })
+}
+
+/// Describes and registers two loose scans with `method` (`apr register --weights`).
+pub fn register_pair(
+    method: &EvalMethod,
+    source: &PointCloud,
+    target: &PointCloud,
+    cfg: &EvalConfig,
+) -> Result<(Described, Described, PairRegistration)> {
+    cfg.validate()?;
+    let s = method.describe(source)?;
+    let t = method.describe(target)?;
+    let pair = Pair {
+        sequence: String::new(),
+        t0: 0,
+        t1: 1,
+    };
+    let r = register_described(&s, &t, &pair, cfg)?;
+    Ok((s, t, r))
+}
+
+/// Where [`evaluate`] gets its pairs' data. Errors are messages; they become failed records.
+pub trait PairSource {
+    /// The ground truth `target_from_source` of `pair` (source = `t0`, target = `t1`).
+    fn ground_truth(&mut self, pair: &Pair) -> std::result::Result<Pose, String>;
+    /// The points of frame `frame` of `sequence`, in its sensor frame.
+    fn frame(&mut self, sequence: &str, frame: u64)
+    -> std::result::Result<Arc<PointCloud>, String>;
+}
+
+/// Progress of [`evaluate`].
+pub trait EvalObserver {
+    /// Before the first pair: the number of pairs and the methods, in evaluation order.
+    fn on_start(&mut self, _num_pairs: usize, _methods: &[String]) {}
+    /// After each method finished a pair (`num_pairs × methods` calls in all).
+    fn on_record(&mut self, _record: &PairRecord) {}
+}
+
+impl EvalObserver for () {}
+
+type FrameKey = (String, u64);
+
+/// Evaluates every method on every pair (module docs) and aggregates the records.
+///
+/// Pairs run one after another, each method in turn; frames and descriptors shared by several
+/// pairs are loaded and computed once and dropped after their last use. Errors only for an
+/// invalid `cfg`, an empty method list or duplicate method names: per-pair failures are
+/// records.
+pub fn evaluate(
+    methods: &[EvalMethod],
+    pairs: &[Pair],
+    source: &mut dyn PairSource,
+    cfg: &EvalConfig,
+    observer: &mut dyn EvalObserver,
+) -> Result<EvalReport> {
+    cfg.validate()?;
+    if methods.is_empty() {
+        return Err(Error::config(
+            "methods",
+            "[]",
+            "evaluate at least one method",
+        ));
+    }
+    for (i, m) in methods.iter().enumerate() {
+        if methods[..i].iter().any(|o| o.name == m.name) {
+            return Err(Error::config(
+                "methods",
+                &m.name,
+                "two methods have this name; the tables need distinct names",
+            ));
+        }
+    }
+    let names: Vec<String> = methods.iter().map(|m| m.name.clone()).collect();
+    observer.on_start(pairs.len(), &names);
+
+    let mut last_use: HashMap<FrameKey, usize> = HashMap::new();
+    for (i, p) in pairs.iter().enumerate() {
+        last_use.insert((p.sequence.clone(), p.t0), i);
+        last_use.insert((p.sequence.clone(), p.t1), i);
+    }
+    type Cached<T> = std::result::Result<Arc<T>, String>;
+    let mut frames: HashMap<FrameKey, Cached<PointCloud>> = HashMap::new();
+    let mut described: Vec<HashMap<FrameKey, Cached<Described>>> =
+        vec![HashMap::new(); methods.len()];
+    let mut records = Vec::with_capacity(pairs.len() * methods.len());
+
+    for (i, pair) in pairs.iter().enumerate() {
+        let truth = source.ground_truth(pair);
+        let distance = truth.as_ref().ok().map(|t| t.translation.vector.norm());
+        let keys = [
+            (pair.sequence.clone(), pair.t0),
+            (pair.sequence.clone(), pair.t1),
+        ];
+        for (m, method) in methods.iter().enumerate() {
+            let record = match &truth {
+                Err(msg) => {
+                    let mut r =
+                        PairRecord::failed(&method.name, pair, None, PairStatus::LoadFailed);
+                    r.message = Some(format!("ground truth: {msg}"));
+                    r
+                }
+                Ok(truth) => {
+                    let mut features_s = 0.0;
+                    let mut frames_described = 0;
+                    let mut got: Vec<std::result::Result<Arc<Described>, (PairStatus, String)>> =
+                        Vec::with_capacity(2);
+                    for key in &keys {
+                        if let Some(d) = described[m].get(key) {
+                            got.push(d.clone().map_err(|e| (PairStatus::FeaturesFailed, e)));
+                            continue;
+                        }
+                        let cloud = frames
+                            .entry(key.clone())
+                            .or_insert_with(|| source.frame(&key.0, key.1))
+                            .clone();
+                        let d = match cloud {
+                            Err(e) => Err((
+                                PairStatus::LoadFailed,
+                                format!("frame {} of sequence {}: {e}", key.1, key.0),
+                            )),
+                            Ok(c) => {
+                                let d = method.describe(&c).map(Arc::new).map_err(|e| {
+                                    format!("descriptors of frame {} of {}: {e}", key.1, key.0)
+                                });
+                                if let Ok(d) = &d {
+                                    features_s += d.seconds;
+                                    frames_described += 1;
+                                }
+                                described[m].insert(key.clone(), d.clone());
+                                d.map_err(|e| (PairStatus::FeaturesFailed, e))
+                            }
+                        };
+                        got.push(d);
+                    }
+                    let (s, t) = (got[0].clone(), got[1].clone());
+                    match (s, t) {
+                        (Err((status, msg)), _) | (_, Err((status, msg))) => {
+                            let mut r = PairRecord::failed(&method.name, pair, distance, status);
+                            r.message = Some(msg);
+                            r.features_s = features_s;
+                            r.frames_described = frames_described;
+                            r
+                        }
+                        (Ok(s), Ok(t)) => {
+                            let mut r = PairRecord::failed(
+                                &method.name,
+                                pair,
+                                distance,
+                                PairStatus::RegistrationFailed,
+                            );
+                            r.features_s = features_s;
+                            r.frames_described = frames_described;
+                            r.num_source_voxels = Some(s.points.len());
+                            r.num_target_voxels = Some(t.points.len());
+                            match register_described(&s, &t, pair, cfg) {
+                                Err(e) => r.message = Some(e.to_string()),
+                                Ok(reg) => {
+                                    let e = apr_register::pose_error(&reg.estimate, truth);
+                                    r.status = PairStatus::Registered;
+                                    r.rre_deg = Some(e.rre_deg);
+                                    r.rte_m = Some(e.rte_m);
+                                    r.loose = SuccessCriterion::LOOSE.accepts(&e);
+                                    r.normal = SuccessCriterion::NORMAL.accepts(&e);
+                                    r.strict = SuccessCriterion::STRICT.accepts(&e);
+                                    r.num_correspondences = Some(reg.ransac.num_correspondences);
+                                    r.num_inliers = Some(reg.ransac.num_inliers);
+                                    r.ransac_iterations = Some(reg.ransac.num_iterations);
+                                    r.registration_s = reg.seconds;
+                                    r.estimate = Some(apr_cloud::pose_to_rows(&reg.estimate));
+                                }
+                            }
+                            r
+                        }
+                    }
+                }
+            };
+            observer.on_record(&record);
+            records.push(record);
+        }
+        for key in &keys {
+            if last_use.get(key) == Some(&i) {
+                frames.remove(key);
+                for d in &mut described {
+                    d.remove(key);
+                }
+            }
+        }
+    }
+    Ok(summarize(records, &names, cfg))
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,402 @@
+//! Tests of the evaluation driver and its reports on a small synthetic scene (FPFH, so no
+//! weights are needed).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use apr_cloud::{PointCloud, Pose};
+use apr_data::Pair;
+use nalgebra::Vector3;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+
+/// A street-like scene: ground, two building faces with windows, poles, boxes.
+fn scene(seed: u64) -> Vec<[f32; 3]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut p = Vec::new();
+    let jitter = |v: f32, rng: &mut ChaCha8Rng| v + rng.random_range(-0.02f32..0.02);
+    for i in 0..90 {
+        for j in 0..40 {
+            let (x, y) = (-13.5 + 0.3 * i as f32, -6.0 + 0.3 * j as f32);
+            p.push([
+                jitter(x, &mut rng),
+                jitter(y, &mut rng),
+                jitter(0.0, &mut rng),
+            ]);
+        }
+    }
+    for i in 0..90 {
+        for k in 0..20 {
+            let x = -13.5 + 0.3 * i as f32;
+            let z = 0.3 * k as f32;
+            // Window holes break the facade's symmetry.
+            if (i % 11 < 3) && (5..12).contains(&k) {
+                continue;
+            }
+            p.push([jitter(x, &mut rng), jitter(6.0 + 0.02 * x, &mut rng), z]);
+            if i % 7 != 0 {
+                p.push([jitter(x, &mut rng), jitter(-6.5, &mut rng), z * 0.8]);
+            }
+        }
+    }
+    for (cx, cy, h) in [
+        (-9.0, 3.0, 4.0),
+        (-2.0, -4.0, 3.0),
+        (4.5, 2.0, 5.0),
+        (10.0, -3.5, 2.5),
+    ] {
+        for k in 0..(h / 0.1) as usize {
+            for a in 0..8 {
+                let t = a as f32 * std::f32::consts::TAU / 8.0;
+                p.push([cx + 0.15 * t.cos(), cy + 0.15 * t.sin(), 0.1 * k as f32]);
+            }
+        }
+    }
+    for (cx, cy, s) in [(-5.0, 1.0, 1.5), (7.0, -1.0, 2.0), (1.0, 4.0, 1.0)] {
+        for i in 0..(s / 0.15) as usize {
+            for k in 0..(s / 0.15) as usize {
+                let u = 0.15 * i as f32;
+                let w = 0.15 * k as f32;
+                p.push([cx + u, cy, w]);
+                p.push([cx, cy + u, w]);
+                p.push([cx + u, cy + w, s]);
+            }
+        }
+    }
+    p
+}
+
+/// Source frame = scene; target frame sees the scene moved by `target_from_source`.
+struct FakeSource {
+    truths: HashMap<Pair, Pose>,
+    frames: HashMap<(String, u64), PointCloud>,
+    missing_truth: Vec<Pair>,
+    frame_loads: HashMap<(String, u64), usize>,
+}
+
+impl PairSource for FakeSource {
+    fn ground_truth(&mut self, pair: &Pair) -> std::result::Result<Pose, String> {
+        if self.missing_truth.contains(pair) {
+            return Err(format!("no pose for frame {}", pair.t1));
+        }
+        self.truths
+            .get(pair)
+            .copied()
+            .ok_or_else(|| "unknown pair".to_string())
+    }
+
+    fn frame(
+        &mut self,
+        sequence: &str,
+        frame: u64,
+    ) -> std::result::Result<Arc<PointCloud>, String> {
+        let key = (sequence.to_string(), frame);
+        *self.frame_loads.entry(key.clone()).or_default() += 1;
+        self.frames
+            .get(&key)
+            .cloned()
+            .map(Arc::new)
+            .ok_or_else(|| format!("{sequence}/velodyne/{frame:06}.bin: no such file"))
+    }
+}
+
+fn pair(t0: u64, t1: u64) -> Pair {
+    Pair {
+        sequence: "05".to_string(),
+        t0,
+        t1,
+    }
+}
+
+/// Frames 0..=3: frame k is the scene seen from `poses[k]`; frame 9 is referenced but absent.
+fn fixture() -> (FakeSource, Vec<Pair>) {
+    let base = scene(1);
+    // world_from_frame of each frame.
+    let poses = [
+        Pose::identity(),
+        Pose::new(Vector3::new(3.0, 0.5, 0.0), Vector3::new(0.0, 0.0, 0.12)),
+        Pose::new(Vector3::new(7.0, -0.5, 0.0), Vector3::new(0.0, 0.0, -0.2)),
+        Pose::new(Vector3::new(10.0, 0.2, 0.0), Vector3::new(0.0, 0.0, 0.05)),
+    ];
+    let mut frames = HashMap::new();
+    for (k, p) in poses.iter().enumerate() {
+        let inv = p.inverse();
+        let mut pts = base.clone();
+        apr_cloud::transform_points(&mut pts, &inv);
+        frames.insert(("05".to_string(), k as u64), PointCloud::new(pts));
+    }
+    let pairs = vec![pair(0, 1), pair(0, 2), pair(1, 9), pair(2, 3), pair(1, 3)];
+    let mut truths = HashMap::new();
+    for p in &pairs {
+        let w0 = poses[p.t0 as usize];
+        // Frame 9 has a pose but no scan.
+        let w1 = poses
+            .get(p.t1 as usize)
+            .copied()
+            .unwrap_or(Pose::translation(9.0, 0.0, 0.0));
+        truths.insert(p.clone(), w1.inverse() * w0);
+    }
+    let source = FakeSource {
+        truths,
+        frames,
+        missing_truth: vec![pair(1, 3)],
+        frame_loads: HashMap::new(),
+    };
+    (source, pairs)
+}
+
+fn quick_config() -> EvalConfig {
+    let mut cfg = EvalConfig::default();
+    cfg.ransac.max_iterations = 20_000;
+    cfg.bins = vec![[0.0, 5.0], [5.0, 10.0]];
+    cfg
+}
+
+#[derive(Default)]
+struct Recorder {
+    started: Option<(usize, Vec<String>)>,
+    seen: Vec<PairRecord>,
+}
+
+impl EvalObserver for Recorder {
+    fn on_start(&mut self, num_pairs: usize, methods: &[String]) {
+        self.started = Some((num_pairs, methods.to_vec()));
+    }
+    fn on_record(&mut self, record: &PairRecord) {
+        self.seen.push(record.clone());
+    }
+}
+
+fn run_fixture() -> (EvalReport, FakeSource, Recorder) {
+    let (mut source, pairs) = fixture();
+    let mut rec = Recorder::default();
+    let report = evaluate(
+        &[EvalMethod::fpfh()],
+        &pairs,
+        &mut source,
+        &quick_config(),
+        &mut rec,
+    )
+    .unwrap();
+    (report, source, rec)
+}
+
+#[test]
+fn failed_pairs_count_in_every_denominator() {
+    let (report, source, rec) = run_fixture();
+    assert_eq!(rec.started, Some((5, vec!["FPFH".to_string()])));
+    assert_eq!(rec.seen, report.records);
+    let by = |t0, t1| {
+        report
+            .records
+            .iter()
+            .find(|r| r.t0 == t0 && r.t1 == t1)
+            .unwrap()
+    };
+    // Registrable pairs are right.
+    for (t0, t1) in [(0, 1), (0, 2), (2, 3)] {
+        let r = by(t0, t1);
+        assert_eq!(r.status, PairStatus::Registered, "{r:?}");
+        assert!(r.normal, "{r:?}");
+        assert!(r.rre_deg.unwrap() < 1.0 && r.rte_m.unwrap() < 0.3, "{r:?}");
+    }
+    // A missing frame and a missing ground truth are failures, with messages naming them.
+    let missing = by(1, 9);
+    assert_eq!(missing.status, PairStatus::LoadFailed);
+    assert!(
+        missing.message.as_deref().unwrap().contains("000009.bin"),
+        "{missing:?}"
+    );
+    assert!(missing.distance_m.is_some());
+    let no_truth = by(1, 3);
+    assert_eq!(no_truth.status, PairStatus::LoadFailed);
+    assert!(
+        no_truth
+            .message
+            .as_deref()
+            .unwrap()
+            .contains("ground truth")
+    );
+    assert_eq!(no_truth.distance_m, None);
+    assert_eq!(no_truth.pose_error(), apr_register::PoseError::NO_ESTIMATE);
+
+    let m = report.method("FPFH").unwrap();
+    assert_eq!(m.num_pairs, 5);
+    assert_eq!(m.num_registered, 3);
+    assert_eq!(m.num_load_failed, 2);
+    let normal = m.under(NamedCriterion::Normal).unwrap();
+    assert_eq!(normal.num_pairs, 5);
+    assert_eq!(normal.num_successful, 3);
+    assert!((normal.recall - 0.6).abs() < 1e-12);
+    // Bins: (0,1) 3.0 m and (2,3) 3.1 m in [0, 5]; (0,2) 7.0 m and (1,9) 6.0 m (frame 9 has
+    // a pose but no scan) in [5, 10]; (1,3) has no distance and goes to `other`.
+    assert_eq!(m.bins[0].num_pairs, 2);
+    assert_eq!(m.bins[0].num_successful, 2);
+    assert_eq!(m.bins[1].num_pairs, 2);
+    assert_eq!(m.bins[1].num_successful, 1);
+    assert_eq!(m.bins[1].recall, Some(0.5));
+    assert_eq!((m.num_unbinned, m.num_unbinned_successful), (1, 0));
+    // Frames shared by several pairs are loaded once (frame 9 too: its failure is cached).
+    for (key, n) in &source.frame_loads {
+        assert_eq!(*n, 1, "{key:?} loaded {n} times");
+    }
+    assert!(m.mean_features_s.unwrap() > 0.0);
+}
+
+#[test]
+fn reports_parse_back_to_the_same_numbers() {
+    let (report, _, _) = run_fixture();
+    // CSV round trip, exactly (floats in shortest round-trip form).
+    let csv = records_csv(&report.records);
+    let back = parse_records_csv(&csv, "results.csv").unwrap();
+    assert_eq!(back, report.records);
+    let again = summarize(back, &["FPFH".to_string()], &report.config);
+    assert_eq!(again, report);
+    // JSON round trip.
+    let json = report.to_json().unwrap();
+    assert_eq!(EvalReport::from_json(&json).unwrap(), report);
+    // Markdown: Table 3's cells and Table 1's RR read back as the summary says.
+    let md = report.to_markdown("t", &["command: test".to_string()]);
+    let tables = parse_markdown_tables(&md);
+    assert_eq!(tables.len(), 3, "{md}");
+    let t3 = tables
+        .iter()
+        .find(|t| t.heading.starts_with("Table 3"))
+        .unwrap();
+    assert_eq!(t3.header, ["Method", "[0, 5]", "[5, 10]", "other"]);
+    assert_eq!(t3.cell("FPFH", "[0, 5]"), Some("100.0 (2/2)"));
+    assert_eq!(t3.cell("FPFH", "[5, 10]"), Some("50.0 (1/2)"));
+    assert_eq!(t3.cell("FPFH", "other"), Some("0.0 (0/1)"));
+    let t1 = tables
+        .iter()
+        .find(|t| t.heading.starts_with("Table 1"))
+        .unwrap();
+    assert_eq!(t1.cell("FPFH", "normal RR (%)"), Some("60.0"));
+    assert_eq!(t1.cell("FPFH", "Pairs"), Some("5"));
+    assert_eq!(t1.cell("FPFH", "Failed"), Some("2"));
+}
+
+#[test]
+fn csv_quoting_and_errors() {
+    let (report, _, _) = run_fixture();
+    let mut recs = report.records.clone();
+    recs[0].message = Some("a, \"quoted\"\nmessage".to_string());
+    recs[0].method = "FCGF+APR(a), v2".to_string();
+    let back = parse_records_csv(&records_csv(&recs), "x.csv").unwrap();
+    assert_eq!(back, recs);
+
+    let csv = records_csv(&report.records);
+    let mut lines: Vec<String> = csv.lines().map(String::from).collect();
+    lines[2] = lines[2]
+        .replacen(",05,", ",05,x", 1)
+        .replacen(",0,2,", ",zero,2,", 1);
+    let e = parse_records_csv(&lines.join("\n"), "x.csv")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("x.csv") && e.contains("line 3") && e.contains("t0"),
+        "{e}"
+    );
+    let e = parse_records_csv("method,foo\n", "y.csv")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("y.csv") && e.contains("header"), "{e}");
+    let truncated = csv.lines().take(2).collect::<Vec<_>>().join("\n") + "\nFPFH,05,1";
+    let e = parse_records_csv(&truncated, "z.csv")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("line 3") && e.contains("3 fields"), "{e}");
+}
+
+#[test]
+fn a_pair_does_not_depend_on_its_list() {
+    let (mut a, _) = fixture();
+    let (mut b, _) = fixture();
+    let cfg = quick_config();
+    let m = [EvalMethod::fpfh()];
+    let ra = evaluate(&m, &[pair(0, 2), pair(2, 3)], &mut a, &cfg, &mut ()).unwrap();
+    let rb = evaluate(
+        &m,
+        &[pair(2, 3), pair(0, 1), pair(0, 2)],
+        &mut b,
+        &cfg,
+        &mut (),
+    )
+    .unwrap();
+    let get = |r: &EvalReport| {
+        r.records
+            .iter()
+            .find(|x| x.t0 == 0 && x.t1 == 2)
+            .unwrap()
+            .clone()
+    };
+    let (x, y) = (get(&ra), get(&rb));
+    assert_eq!(x.estimate, y.estimate);
+    assert_eq!(x.num_inliers, y.num_inliers);
+}
+
+#[test]
+fn bins_include_both_edges_and_configs_are_checked() {
+    let mut cfg = EvalConfig::default();
+    assert!(cfg.validate().is_ok());
+    let rec = |d: f64| {
+        let mut r = PairRecord::failed("m", &pair(0, 1), Some(d), PairStatus::RegistrationFailed);
+        r.message = Some("x".to_string());
+        r
+    };
+    let report = summarize(
+        vec![rec(10.0), rec(5.0), rec(50.0), rec(50.5), rec(4.9)],
+        &["m".to_string()],
+        &cfg,
+    );
+    let m = &report.methods[0];
+    let counts: Vec<usize> = m.bins.iter().map(|b| b.num_pairs).collect();
+    assert_eq!(counts, [2, 0, 0, 0, 1]);
+    assert_eq!(m.num_unbinned, 2);
+    assert_eq!(m.bins[1].recall, None);
+    assert!(report.table3_markdown().contains("– (0/0)"));
+
+    cfg.bins.push([30.0, 20.0]);
+    let e = cfg.validate().unwrap_err().to_string();
+    assert!(e.contains("bins[5]"), "{e}");
+    let cfg = EvalConfig {
+        sample_points: Some(0),
+        ..EvalConfig::default()
+    };
+    assert!(
+        cfg.validate()
+            .unwrap_err()
+            .to_string()
+            .contains("sample_points")
+    );
+    let mut cfg = EvalConfig::default();
+    cfg.ransac.ransac_n = 2;
+    assert!(cfg.validate().unwrap_err().to_string().contains("ransac_n"));
+}
+
+#[test]
+fn duplicate_or_missing_methods_are_errors() {
+    let (mut s, pairs) = fixture();
+    let cfg = quick_config();
+    let e = evaluate(&[], &pairs, &mut s, &cfg, &mut ()).unwrap_err();
+    assert!(e.to_string().contains("methods"), "{e}");
+    let two = [EvalMethod::fpfh(), EvalMethod::fpfh()];
+    let e = evaluate(&two, &pairs, &mut s, &cfg, &mut ()).unwrap_err();
+    assert!(e.to_string().contains("FPFH"), "{e}");
+}
+
+#[test]
+fn sampling_mode_and_icp_register_too() {
+    let (mut s, _) = fixture();
+    let mut cfg = quick_config();
+    cfg.sample_points = Some(1500);
+    cfg.icp = Some(apr_register::IcpConfig::default());
+    let r = evaluate(&[EvalMethod::fpfh()], &[pair(0, 1)], &mut s, &cfg, &mut ()).unwrap();
+    let rec = &r.records[0];
+    assert_eq!(rec.status, PairStatus::Registered, "{rec:?}");
+    assert!(rec.strict, "{rec:?}");
+    // RANSAC scored one correspondence per sampled source voxel.
+    assert_eq!(rec.num_correspondences, Some(1500));
+}
