@@ -5,6 +5,8 @@
 //! and exit with status 1; `RUST_LOG` controls the `tracing` output on stderr.
 
 mod cmd;
+mod font;
+mod plot;
 
 use clap::{Parser, Subcommand};
 
@@ -20,7 +22,7 @@ struct Cli {
 enum Command {
     /// Print format, point count, bounds, intensity range and NaN count of point-cloud files.
     Info(cmd::info::Args),
-    /// Register two scans (FPFH + RANSAC, optional ICP); with --gt, RRE/RTE and verdicts.
+    /// Register two scans (FPFH or learned descriptors + RANSAC, optional ICP); --gt: verdicts.
     Register(cmd::register::Args),
     /// Convert a point cloud between formats, each chosen by its file extension.
     Convert(cmd::convert::Args),
@@ -40,6 +42,10 @@ enum Command {
     Synth(cmd::synth::Args),
     /// Draw point clouds from above into a PNG (one colour per cloud, or by height).
     View(cmd::view::Args),
+    /// Evaluate trained encoders (and FPFH) on a pair list: RRE/RTE/RR tables, CSV, plots.
+    Eval(cmd::eval::Args),
+    /// Simulate, distil and evaluate FPFH, FCGF and FCGF+APR(a) with no dataset (minutes).
+    Demo(cmd::demo::Args),
 }
 
 fn main() {
@@ -63,6 +69,8 @@ fn main() {
         Command::Bench(a) => cmd::bench::run(a),
         Command::Synth(a) => cmd::synth::run(a),
         Command::View(a) => cmd::view::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Demo(a) => cmd::demo::run(a),
     };
     if let Err(e) = result {
         // One line: the context chain joined by ": ".

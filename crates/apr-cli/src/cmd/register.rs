@@ -8,6 +8,12 @@
 //! The parameters are the project's FPFH baseline (`FpfhRegistrationConfig::default()`, the
 //! recipe of `../shared/peers/bench_o3d_reg.py`) with the voxel-dependent radii scaled to
 //! `--voxel`: normals 2 v / 30, FPFH 5 v / 100, RANSAC and ICP thresholds 2 v.
+//!
+//! With `--weights CKPT` (an encoder checkpoint of `apr train`) the descriptors are the learned
+//! encoder's, computed for every voxel as in training (the checkpoint's voxel size and range;
+//! `--voxel` is ignored), and RANSAC uses the reference evaluation's settings (0.3 m,
+//! `ransac_n` 4, EdgeLength 0.9, Distance 0.3 m, no mutual filter) with `--ransac-iterations`
+//! hypotheses, exactly as one pair of `apr eval`; `--icp` refines on the voxel points.
 
 use std::path::{Path, PathBuf};
 
@@ -37,6 +43,9 @@ pub struct Args {
     /// Descriptor for the correspondences.
     #[arg(long, value_enum, default_value_t = FeatureKind::Fpfh)]
     pub features: FeatureKind,
+    /// Learned descriptors instead of FPFH: an encoder checkpoint of `apr train`.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
     /// Refine the RANSAC estimate with point-to-plane ICP.
     #[arg(long)]
     pub icp: bool,
@@ -46,7 +55,7 @@ pub struct Args {
     /// Write both clouds, the source aligned, coloured apart, as a binary PLY.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// RANSAC iteration cap [count].
+    /// RANSAC iteration cap [count] (FPFH and learned descriptors alike).
     #[arg(long, default_value_t = 50_000)]
     pub ransac_iterations: usize,
     /// RANSAC seed.
@@ -112,19 +121,9 @@ fn ms(d: std::time::Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-/// Runs `apr register`.
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let FeatureKind::Fpfh = args.features;
-    let source = apr_cloud::io::read(&args.source)
-        .with_context(|| format!("reading {}", args.source.display()))?;
-    let target = apr_cloud::io::read(&args.target)
-        .with_context(|| format!("reading {}", args.target.display()))?;
-    let truth = args.gt.as_deref().map(read_matrix).transpose()?;
-    let cfg = config_for(args.voxel, args.icp, args.ransac_iterations, args.seed);
-    let out = register_fpfh(&source, &target, &cfg).context("registering")?;
-    let reg = &out.registration;
+fn print_matrix(pose: &Pose) {
     println!("target_from_source =");
-    let m = reg.target_from_source.to_homogeneous();
+    let m = pose.to_homogeneous();
     for r in 0..4 {
         println!(
             "  {:>13.9} {:>13.9} {:>13.9} {:>13.6}",
@@ -134,6 +133,111 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             m[(r, 3)]
         );
     }
+}
+
+fn print_verdicts(stages: &[(&str, Pose)], truth: &Pose) {
+    for (name, estimate) in stages {
+        let e = pose_error(estimate, truth);
+        let verdicts: Vec<String> = SuccessCriterion::NAMED
+            .iter()
+            .map(|(n, c)| format!("{n} {}", if c.accepts(&e) { "ok" } else { "FAIL" }))
+            .collect();
+        println!(
+            "{name}: RRE {:.4} deg, RTE {:.4} m: {}",
+            e.rre_deg,
+            e.rte_m,
+            verdicts.join(", ")
+        );
+    }
+}
+
+fn write_aligned(
+    path: &Path,
+    source: &apr_cloud::PointCloud,
+    target: &apr_cloud::PointCloud,
+    estimate: &Pose,
+) -> anyhow::Result<()> {
+    let mut moved = source.positions().to_vec();
+    apr_cloud::transform_points(&mut moved, estimate);
+    let bytes = encode_aligned_pair_ply(&moved, target.positions());
+    apr_cloud::io::write_atomic(path, &bytes)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!(
+        "wrote {} (source orange, target blue, {} points)",
+        path.display(),
+        moved.len() + target.len()
+    );
+    Ok(())
+}
+
+/// `apr register --weights`: one pair of `apr eval`.
+fn run_learned(
+    args: &Args,
+    weights: &Path,
+    source: &apr_cloud::PointCloud,
+    target: &apr_cloud::PointCloud,
+    truth: Option<Pose>,
+) -> anyhow::Result<()> {
+    let encoder = super::eval::load_encoder(weights)?;
+    let voxel = encoder.config().data.voxel_size;
+    let method = apr_train::eval::EvalMethod::encoder("learned", encoder);
+    let mut cfg = apr_train::eval::EvalConfig::default();
+    cfg.ransac.max_iterations = args.ransac_iterations;
+    cfg.ransac.seed = args.seed;
+    if args.icp {
+        cfg.icp = Some(apr_register::IcpConfig::default());
+    }
+    let (s, t, reg) =
+        apr_train::eval::register_pair(&method, source, target, &cfg).context("registering")?;
+    print_matrix(&reg.estimate);
+    println!(
+        "points: source {} -> {}, target {} -> {} voxels at {voxel} m; {}-d learned descriptors \
+         ({})",
+        source.len(),
+        s.points.len(),
+        target.len(),
+        t.points.len(),
+        s.dim,
+        weights.display()
+    );
+    println!("RANSAC: {}", reg.ransac);
+    if let Some(icp) = &reg.icp {
+        println!("ICP:    {icp}");
+    }
+    println!(
+        "time [ms]: descriptors {:.1}, matching+ransac{} {:.1}",
+        1e3 * (s.seconds + t.seconds),
+        if reg.icp.is_some() { "+icp" } else { "" },
+        1e3 * reg.seconds
+    );
+    if let Some(truth) = truth {
+        let mut stages = vec![("RANSAC", reg.ransac.target_from_source)];
+        if let Some(icp) = reg.icp {
+            stages.push(("ICP", icp.target_from_source));
+        }
+        print_verdicts(&stages, &truth);
+    }
+    if let Some(path) = &args.out {
+        write_aligned(path, source, target, &reg.estimate)?;
+    }
+    Ok(())
+}
+
+/// Runs `apr register`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let FeatureKind::Fpfh = args.features;
+    let source = apr_cloud::io::read(&args.source)
+        .with_context(|| format!("reading {}", args.source.display()))?;
+    let target = apr_cloud::io::read(&args.target)
+        .with_context(|| format!("reading {}", args.target.display()))?;
+    let truth = args.gt.as_deref().map(read_matrix).transpose()?;
+    if let Some(w) = &args.weights {
+        return run_learned(&args, w, &source, &target, truth);
+    }
+    let cfg = config_for(args.voxel, args.icp, args.ransac_iterations, args.seed);
+    let out = register_fpfh(&source, &target, &cfg).context("registering")?;
+    let reg = &out.registration;
+    print_matrix(&reg.target_from_source);
     println!(
         "points: source {} -> {}, target {} -> {} after {} m voxels",
         source.len(),
@@ -157,35 +261,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ms(t.total())
     );
     if let Some(truth) = truth {
-        let mut stages = vec![("RANSAC", out.ransac)];
+        let mut stages = vec![("RANSAC", out.ransac.target_from_source)];
         if let Some(icp) = out.icp {
-            stages.push(("ICP", icp));
+            stages.push(("ICP", icp.target_from_source));
         }
-        for (name, r) in stages {
-            let e = pose_error(&r.target_from_source, &truth);
-            let verdicts: Vec<String> = SuccessCriterion::NAMED
-                .iter()
-                .map(|(n, c)| format!("{n} {}", if c.accepts(&e) { "ok" } else { "FAIL" }))
-                .collect();
-            println!(
-                "{name}: RRE {:.4} deg, RTE {:.4} m: {}",
-                e.rre_deg,
-                e.rte_m,
-                verdicts.join(", ")
-            );
-        }
+        print_verdicts(&stages, &truth);
     }
     if let Some(path) = &args.out {
-        let mut moved = source.positions().to_vec();
-        apr_cloud::transform_points(&mut moved, &reg.target_from_source);
-        let bytes = encode_aligned_pair_ply(&moved, target.positions());
-        apr_cloud::io::write_atomic(path, &bytes)
-            .with_context(|| format!("writing {}", path.display()))?;
-        println!(
-            "wrote {} (source orange, target blue, {} points)",
-            path.display(),
-            moved.len() + target.len()
-        );
+        write_aligned(path, &source, &target, &reg.target_from_source)?;
     }
     Ok(())
 }

@@ -17,9 +17,12 @@
 //!    the FPFH normal settings when the method has none);
 //! 5. RRE / RTE against the ground truth and the verdict under each named criterion.
 //!
-//! FPFH goes through the same voxels, matching and RANSAC as the learned descriptors, so the
-//! tables compare descriptors and nothing else (this differs from `apr register`'s FPFH
-//! recipe, which is Open3D's tutorial: centroid voxels, mutual filter, `ransac_n` 3, 0.6 m).
+//! FPFH goes through the same voxels and matching as the learned descriptors, but by default
+//! with its own RANSAC recipe ([`EvalConfig::fpfh_ransac`]: the project's FPFH baseline, mutual
+//! filter, `ransac_n` 3, 0.6 m): under the reference's settings its few percent of correct
+//! matches almost never yield a hypothesis that passes the checkers (`fpfh_ransac = None` runs
+//! it so). Each record also carries the correspondences' true inlier ratio, which tells a
+//! descriptor that gave RANSAC nothing from a RANSAC budget that was too small.
 //!
 //! **No pair is dropped.** A pair whose ground truth or frames fail to load, whose
 //! descriptors fail, or for which RANSAC finds no hypothesis passing the checkers is a
@@ -182,9 +185,15 @@ impl EvalMethod {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvalConfig {
-    /// RANSAC (default: the reference, 4 000 000 iterations; `max_iterations` is the
-    /// iteration budget). Its seed is mixed with each pair's identity.
+    /// RANSAC of the learned descriptors (default: the reference, 4 000 000 iterations;
+    /// `max_iterations` is the iteration budget). Its seed is mixed with each pair's identity.
     pub ransac: RansacConfig,
+    /// RANSAC of FPFH; `None` runs FPFH with `ransac` too. Default: the project's FPFH
+    /// baseline ([`RansacConfig::fpfh_baseline`]: mutual filter, `ransac_n` 3, 0.6 m,
+    /// confidence 0.999, 50 000 iterations): with the reference's settings (no mutual filter,
+    /// 4 points within 0.3 m) FPFH's few percent of correct matches almost never give a
+    /// hypothesis that passes the checkers within a budget that fits a CPU.
+    pub fpfh_ransac: Option<RansacConfig>,
     /// Voxels drawn from each cloud before matching [points]; `None` keeps all (`test_apr.py`),
     /// `Some(5000)` is `test_fcgf.py`'s sampling mode.
     pub sample_points: Option<usize>,
@@ -206,6 +215,7 @@ impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {
             ransac: RansacConfig::default(),
+            fpfh_ransac: Some(RansacConfig::fpfh_baseline()),
             sample_points: None,
             sample_seed: 0,
             icp: None,
@@ -223,11 +233,23 @@ impl Default for EvalConfig {
 }
 
 impl EvalConfig {
+    /// The RANSAC settings of `method`.
+    pub fn ransac_for(&self, method: &EvalMethod) -> &RansacConfig {
+        match (&method.kind, &self.fpfh_ransac) {
+            (MethodKind::Fpfh(_), Some(r)) => r,
+            _ => &self.ransac,
+        }
+    }
+
     /// Checks every field (errors name the field).
     pub fn validate(&self) -> Result<()> {
         self.ransac
             .validate()
             .map_err(|e| Error::config("ransac", "", e.to_string()))?;
+        if let Some(r) = &self.fpfh_ransac {
+            r.validate()
+                .map_err(|e| Error::config("fpfh_ransac", "", e.to_string()))?;
+        }
         if let Some(icp) = &self.icp {
             icp.validate()
                 .map_err(|e| Error::config("icp", "", e.to_string()))?;
@@ -263,6 +285,10 @@ pub struct PairRegistration {
     pub icp: Option<Registration>,
     /// Voxels of each cloud that entered matching (after sampling).
     pub num_matched_points: [usize; 2],
+    /// Fraction of the putative correspondences that the ground truth maps within RANSAC's
+    /// `max_correspondence_distance` (the inlier ratio RANSAC had to find), when a truth was
+    /// given.
+    pub truth_inlier_ratio: Option<f64>,
     /// Wall time of matching, RANSAC and ICP [s].
     pub seconds: f64,
 }
@@ -344,6 +370,9 @@ pub struct PairRecord {
     pub num_inliers: Option<usize>,
     /// RANSAC hypotheses drawn.
     pub ransac_iterations: Option<usize>,
+    /// Fraction of the putative correspondences within RANSAC's inlier threshold under the
+    /// ground truth (how many correct matches the descriptors gave RANSAC).
+    pub truth_inlier_ratio: Option<f64>,
     /// Frames whose descriptors this record computed (0–2; descriptors of a frame shared with
     /// an earlier pair are reused).
     pub frames_described: usize,
@@ -402,6 +431,7 @@ impl PairRecord {
             num_correspondences: None,
             num_inliers: None,
             ransac_iterations: None,
+            truth_inlier_ratio: None,
             frames_described: 0,
             features_s: 0.0,
             registration_s: 0.0,
@@ -420,63 +450,126 @@ fn pair_key(seed: u64, pair: &Pair, role: u64) -> u64 {
     derive(seed, Purpose::Evaluation, &[h, pair.t0, pair.t1, role])
 }
 
-/// Matching, RANSAC and optional ICP of two described scans (module docs, steps 2–4). `pair`
-/// keys the random streams.
+/// The fraction of `corr` that `truth` maps within `threshold` [m].
+fn truth_inlier_ratio(
+    source: &[[f32; 3]],
+    target: &[[f32; 3]],
+    corr: &[apr_register::Correspondence],
+    truth: &Pose,
+    threshold: f64,
+) -> f64 {
+    if corr.is_empty() {
+        return 0.0;
+    }
+    let t2 = (threshold * threshold) as f32;
+    let hits = corr
+        .iter()
+        .filter(|c| {
+            let p = apr_cloud::transform_point(&source[c.source as usize], truth);
+            apr_cloud::dist_sq(&p, &target[c.target as usize]) < t2
+        })
+        .count();
+    hits as f64 / corr.len() as f64
+}
+
+/// Why [`register_described`] gave no estimate, with what was measured before.
+#[derive(Debug)]
+pub struct RegistrationFailure {
+    /// The error (e.g. no RANSAC hypothesis passed the checkers).
+    pub error: Error,
+    /// Wall time until the failure [s].
+    pub seconds: f64,
+    /// Putative correspondences, when matching finished.
+    pub num_correspondences: Option<usize>,
+    /// Their true inlier ratio, when matching finished and a truth was given.
+    pub truth_inlier_ratio: Option<f64>,
+}
+
+/// Matching, RANSAC (`ransac`) and optional ICP of two described scans (module docs, steps
+/// 2–4). `pair` keys the random streams; with `truth`, the correspondences' true inlier ratio
+/// is measured too.
 pub fn register_described(
     source: &Described,
     target: &Described,
     pair: &Pair,
+    ransac: &RansacConfig,
     cfg: &EvalConfig,
-) -> Result<PairRegistration> {
+    truth: Option<&Pose>,
+) -> std::result::Result<PairRegistration, Box<RegistrationFailure>> {
     let t = Instant::now();
-    let pick = |d: &Described, role: u64| -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
-        match cfg.sample_points {
-            Some(n) if !d.points.is_empty() => {
-                let idx = apr_register::sample_uniform(
-                    d.points.len(),
-                    n,
-                    pair_key(cfg.sample_seed, pair, role),
-                )?;
-                let pts = idx.iter().map(|&i| d.points[i]).collect();
-                let mut f = Vec::with_capacity(idx.len() * d.dim);
-                for &i in &idx {
-                    f.extend_from_slice(&d.features[i * d.dim..(i + 1) * d.dim]);
+    let mut num_corr = None;
+    let mut truth_ratio = None;
+    let mut run = || -> Result<PairRegistration> {
+        let pick = |d: &Described, role: u64| -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
+            match cfg.sample_points {
+                Some(n) if !d.points.is_empty() => {
+                    let idx = apr_register::sample_uniform(
+                        d.points.len(),
+                        n,
+                        pair_key(cfg.sample_seed, pair, role),
+                    )?;
+                    let pts = idx.iter().map(|&i| d.points[i]).collect();
+                    let mut f = Vec::with_capacity(idx.len() * d.dim);
+                    for &i in &idx {
+                        f.extend_from_slice(&d.features[i * d.dim..(i + 1) * d.dim]);
+                    }
+                    Ok((pts, f))
                 }
-                Ok((pts, f))
+                _ => Ok((d.points.clone(), d.features.clone())),
             }
-            _ => Ok((d.points.clone(), d.features.clone())),
+        };
+        let (sp, sf) = pick(source, 0)?;
+        let (tp, tf) = pick(target, 1)?;
+        let sv = FeatureView::new(&sf, source.dim)?;
+        let tv = FeatureView::new(&tf, target.dim)?;
+        let mut ransac_cfg = *ransac;
+        ransac_cfg.seed = pair_key(ransac.seed, pair, 2);
+        ransac_cfg.validate()?;
+        let corr = apr_register::feature_correspondences(sv, tv, &ransac_cfg)?;
+        num_corr = Some(corr.len());
+        truth_ratio = truth.map(|tr| {
+            truth_inlier_ratio(&sp, &tp, &corr, tr, ransac_cfg.max_correspondence_distance)
+        });
+        let ransac = apr_register::ransac_from_correspondences(&sp, &tp, &corr, &ransac_cfg)?;
+        let mut estimate = ransac.target_from_source;
+        let mut icp_reg = None;
+        if let Some(icp_cfg) = &cfg.icp {
+            let src = PointCloud::new(source.points.clone());
+            let mut tgt = PointCloud::new(target.points.clone());
+            if icp_cfg.method == IcpMethod::PointToPlane {
+                let normals = match &target.normals {
+                    Some(n) => n.clone(),
+                    None => apr_register::compute_normals(&target.points, &cfg.icp_normals)?,
+                };
+                tgt.set_normals(Some(normals))?;
+            }
+            let r = apr_register::icp(&src, &tgt, &estimate, icp_cfg)?;
+            estimate = r.target_from_source;
+            icp_reg = Some(r);
         }
+        Ok(PairRegistration {
+            estimate,
+            ransac,
+            icp: icp_reg,
+            num_matched_points: [sp.len(), tp.len()],
+            truth_inlier_ratio: None,
+            seconds: 0.0,
+        })
     };
-    let (sp, sf) = pick(source, 0)?;
-    let (tp, tf) = pick(target, 1)?;
-    let sv = FeatureView::new(&sf, source.dim)?;
-    let tv = FeatureView::new(&tf, target.dim)?;
-    let mut ransac_cfg = cfg.ransac;
-    ransac_cfg.seed = pair_key(cfg.ransac.seed, pair, 2);
-    let ransac = apr_register::ransac_from_features(&sp, &tp, sv, tv, &ransac_cfg)?;
-    let mut estimate = ransac.target_from_source;
-    let mut icp_reg = None;
-    if let Some(icp_cfg) = &cfg.icp {
-        let src = PointCloud::new(source.points.clone());
-        let mut tgt = PointCloud::new(target.points.clone());
-        if icp_cfg.method == IcpMethod::PointToPlane {
-            let normals = match &target.normals {
-                Some(n) => n.clone(),
-                None => apr_register::compute_normals(&target.points, &cfg.icp_normals)?,
-            };
-            tgt.set_normals(Some(normals))?;
+    let result = run();
+    match result {
+        Ok(mut r) => {
+            r.seconds = t.elapsed().as_secs_f64();
+            r.truth_inlier_ratio = truth_ratio;
+            Ok(r)
         }
-        let r = apr_register::icp(&src, &tgt, &estimate, icp_cfg)?;
-        estimate = r.target_from_source;
-        icp_reg = Some(r);
+        Err(error) => Err(Box::new(RegistrationFailure {
+            error,
+            seconds: t.elapsed().as_secs_f64(),
+            num_correspondences: num_corr,
+            truth_inlier_ratio: truth_ratio,
+        })),
     }
-    Ok(PairRegistration {
-        estimate,
-        ransac,
-        icp: icp_reg,
-        num_matched_points: [sp.len(), tp.len()],
-        seconds: t.elapsed().as_secs_f64(),
-    })
 }
 
 /// Describes and registers two loose scans with `method` (`apr register --weights`).
@@ -494,7 +587,8 @@ pub fn register_pair(
         t0: 0,
         t1: 1,
     };
-    let r = register_described(&s, &t, &pair, cfg)?;
+    let r = register_described(&s, &t, &pair, cfg.ransac_for(method), cfg, None)
+        .map_err(|f| f.error)?;
     Ok((s, t, r))
 }
 
@@ -631,8 +725,20 @@ pub fn evaluate(
                             r.frames_described = frames_described;
                             r.num_source_voxels = Some(s.points.len());
                             r.num_target_voxels = Some(t.points.len());
-                            match register_described(&s, &t, pair, cfg) {
-                                Err(e) => r.message = Some(e.to_string()),
+                            match register_described(
+                                &s,
+                                &t,
+                                pair,
+                                cfg.ransac_for(method),
+                                cfg,
+                                Some(truth),
+                            ) {
+                                Err(f) => {
+                                    r.message = Some(f.error.to_string());
+                                    r.registration_s = f.seconds;
+                                    r.num_correspondences = f.num_correspondences;
+                                    r.truth_inlier_ratio = f.truth_inlier_ratio;
+                                }
                                 Ok(reg) => {
                                     let e = apr_register::pose_error(&reg.estimate, truth);
                                     r.status = PairStatus::Registered;
@@ -644,6 +750,7 @@ pub fn evaluate(
                                     r.num_correspondences = Some(reg.ransac.num_correspondences);
                                     r.num_inliers = Some(reg.ransac.num_inliers);
                                     r.ransac_iterations = Some(reg.ransac.num_iterations);
+                                    r.truth_inlier_ratio = reg.truth_inlier_ratio;
                                     r.registration_s = reg.seconds;
                                     r.estimate = Some(apr_cloud::pose_to_rows(&reg.estimate));
                                 }

@@ -117,8 +117,11 @@ pub struct MethodSummary {
     pub num_unbinned_successful: usize,
     /// Mean wall time of one frame's descriptors, over the frames computed [s].
     pub mean_features_s: Option<f64>,
-    /// Mean wall time of matching + RANSAC (+ ICP), over the registered pairs [s].
+    /// Mean wall time of matching + RANSAC (+ ICP), over the pairs that reached it [s].
     pub mean_registration_s: Option<f64>,
+    /// Mean fraction of correct putative correspondences (within RANSAC's threshold under the
+    /// ground truth), over the pairs that reached matching.
+    pub mean_truth_inlier_ratio: Option<f64>,
 }
 
 impl MethodSummary {
@@ -211,9 +214,17 @@ pub fn summarize(records: Vec<PairRecord>, methods: &[String], cfg: &EvalConfig)
                     .then(|| feature_time / frames_computed as f64),
                 mean_registration_s: mean(
                     mine.iter()
-                        .filter(|r| r.status == PairStatus::Registered)
+                        .filter(|r| {
+                            matches!(
+                                r.status,
+                                PairStatus::Registered | PairStatus::RegistrationFailed
+                            )
+                        })
                         .map(|r| r.registration_s)
                         .collect(),
+                ),
+                mean_truth_inlier_ratio: mean(
+                    mine.iter().filter_map(|r| r.truth_inlier_ratio).collect(),
                 ),
             }
         })
@@ -312,18 +323,19 @@ impl EvalReport {
     pub fn failures_markdown(&self) -> String {
         let mut s = String::from(
             "| Method | Registered | Load failed | Descriptors failed | RANSAC failed | \
-             Descriptors per frame (s) | Registration per pair (s) |\n\
-             |---|---:|---:|---:|---:|---:|---:|\n",
+             Correct matches (%) | Descriptors per frame (s) | Registration per pair (s) |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for m in &self.methods {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} |",
                 m.method,
                 m.num_registered,
                 m.num_load_failed,
                 m.num_features_failed,
                 m.num_registration_failed,
+                fmt_opt(m.mean_truth_inlier_ratio, 100.0, 1),
                 fmt_opt(m.mean_features_s, 1.0, 2),
                 fmt_opt(m.mean_registration_s, 1.0, 2)
             );
@@ -338,21 +350,31 @@ impl EvalReport {
         for line in preamble {
             let _ = writeln!(s, "{line}  ");
         }
-        let r = &self.config.ransac;
+        let describe = |r: &apr_register::RansacConfig| {
+            format!(
+                "{} m, n = {}, EdgeLength {}, Distance {}, mutual filter {}, at most {} \
+                 iterations ({:?})",
+                r.max_correspondence_distance,
+                r.ransac_n,
+                r.edge_length_similarity
+                    .map_or("off".to_string(), |v| v.to_string()),
+                r.distance_threshold
+                    .map_or("off".to_string(), |v| format!("{v} m")),
+                if r.mutual_filter { "on" } else { "off" },
+                r.max_iterations,
+                r.criteria
+            )
+        };
         let _ = write!(
             s,
-            "\nSettings: RANSAC {} m, n = {}, EdgeLength {}, Distance {}, mutual filter {}, \
-             at most {} iterations ({:?}); {}; ICP {}. RR counts every pair of the list: a pair \
-             that fails to load, describe or register is a failure, never dropped.\n\n",
-            r.max_correspondence_distance,
-            r.ransac_n,
-            r.edge_length_similarity
-                .map_or("off".to_string(), |v| v.to_string()),
-            r.distance_threshold
-                .map_or("off".to_string(), |v| format!("{v} m")),
-            if r.mutual_filter { "on" } else { "off" },
-            r.max_iterations,
-            r.criteria,
+            "\nSettings: RANSAC {}; FPFH's RANSAC {}; {}; ICP {}. RR counts every pair of the \
+             list: a pair that fails to load, describe or register is a failure, never \
+             dropped.\n\n",
+            describe(&self.config.ransac),
+            self.config
+                .fpfh_ransac
+                .as_ref()
+                .map_or("the same".to_string(), describe),
             match self.config.sample_points {
                 None => "every voxel matched".to_string(),
                 Some(n) => format!("{n} random voxels per cloud matched"),
@@ -393,7 +415,7 @@ impl EvalReport {
 }
 
 /// The columns of the per-pair CSV, in order.
-pub const CSV_COLUMNS: [&str; 22] = [
+pub const CSV_COLUMNS: [&str; 23] = [
     "method",
     "sequence",
     "t0",
@@ -410,6 +432,7 @@ pub const CSV_COLUMNS: [&str; 22] = [
     "num_correspondences",
     "num_inliers",
     "ransac_iterations",
+    "truth_inlier_ratio",
     "frames_described",
     "features_s",
     "registration_s",
@@ -468,6 +491,7 @@ pub fn records_csv(records: &[PairRecord]) -> String {
             opt(&r.num_correspondences),
             opt(&r.num_inliers),
             opt(&r.ransac_iterations),
+            opt(&r.truth_inlier_ratio),
             r.frames_described.to_string(),
             r.features_s.to_string(),
             r.registration_s.to_string(),
@@ -608,10 +632,10 @@ pub fn parse_records_csv(text: &str, origin: &str) -> Result<Vec<PairRecord>> {
         };
         let status = PairStatus::from_name(&f[5])
             .ok_or_else(|| bad(line, format!("column `status`: unknown `{}`", f[5])))?;
-        let estimate = if f[19].is_empty() {
+        let estimate = if f[20].is_empty() {
             None
         } else {
-            let v: Vec<f64> = f[19]
+            let v: Vec<f64> = f[20]
                 .split(' ')
                 .map(|x| num(("estimate", x), line, &bad))
                 .collect::<Result<_>>()?;
@@ -642,13 +666,14 @@ pub fn parse_records_csv(text: &str, origin: &str) -> Result<Vec<PairRecord>> {
             num_correspondences: opt_num(col(13), line, &bad)?,
             num_inliers: opt_num(col(14), line, &bad)?,
             ransac_iterations: opt_num(col(15), line, &bad)?,
-            frames_described: num(col(16), line, &bad)?,
-            features_s: num(col(17), line, &bad)?,
-            registration_s: num(col(18), line, &bad)?,
+            truth_inlier_ratio: opt_num(col(16), line, &bad)?,
+            frames_described: num(col(17), line, &bad)?,
+            features_s: num(col(18), line, &bad)?,
+            registration_s: num(col(19), line, &bad)?,
             estimate,
-            message: (!f[20].is_empty()).then(|| f[20].clone()),
+            message: (!f[21].is_empty()).then(|| f[21].clone()),
         });
-        let _: usize = num(col(21), line, &bad)?;
+        let _: usize = num(col(22), line, &bad)?;
     }
     Ok(out)
 }

@@ -393,10 +393,15 @@ fn sampling_mode_and_icp_register_too() {
     let mut cfg = quick_config();
     cfg.sample_points = Some(1500);
     cfg.icp = Some(apr_register::IcpConfig::default());
+    // FPFH under the learned descriptors' RANSAC: no mutual filter, one match per voxel.
+    cfg.fpfh_ransac = None;
     let r = evaluate(&[EvalMethod::fpfh()], &[pair(0, 1)], &mut s, &cfg, &mut ()).unwrap();
     let rec = &r.records[0];
     assert_eq!(rec.status, PairStatus::Registered, "{rec:?}");
     assert!(rec.strict, "{rec:?}");
     // RANSAC scored one correspondence per sampled source voxel.
     assert_eq!(rec.num_correspondences, Some(1500));
+    // (Sampling both clouds independently keeps a source voxel's true partner with
+    // probability 1500 / 6556, so the ratio is far below the unsampled one.)
+    assert!(rec.truth_inlier_ratio.unwrap() > 0.03, "{rec:?}");
 }

@@ -1,0 +1,363 @@
+//! `apr demo`: the whole method on a fresh machine, no dataset needed.
+//!
+//! ```text
+//! apr demo                 # a few minutes on 2 cores (release build)
+//! apr demo --quick         # one pair per distance bin (the end-to-end test runs this)
+//! apr demo --random-init   # also the untrained encoder, the floor the trained ones must beat
+//! ```
+//!
+//! 1. Plans synthetic sequence 05 of world seed 0 (`apr_sim::sequence_seed(0, 5)`, 300 frames,
+//!    HDL-64E): exactly the sequence `apr synth --out data/synth --sequences 7 --frames 300
+//!    --seed 0` writes as `05`, which the shipped models never saw (they train on 00–03 and
+//!    validate on 04; 05–06 are the test split).
+//! 2. Distils pairs from its poses with APR's rule (ψ = 3, α = 10 m, neighbourhoods required,
+//!    start at frame 0, next t0 five frames on, distance seed 0: the `data.pairs` of
+//!    `configs/fcgf-synth.toml`) for each distance bin [5, 10], [10, 20], [20, 30], [30, 40],
+//!    [40, 50] m and keeps `--pairs-per-bin` of each, evenly spread (default 5, `--quick` 1).
+//! 3. Simulates only the frames those pairs use and writes them in the KITTI layout under
+//!    `OUT/data` (byte-identical to the full sequence's scans), and the list as
+//!    `OUT/pairs.csv`.
+//! 4. Evaluates FPFH, FCGF (`models/fcgf-synth.safetensors`) and FCGF+APR(a)
+//!    (`models/fcgf-apr-a-synth.safetensors`) exactly as `apr eval` does, with a RANSAC budget
+//!    of `--ransac-iterations` (default 100 000 hypotheses, `--quick` 50 000; the reference's
+//!    4 000 000 do not fit the demo's 10 minutes on 2 cores), and writes `OUT/report.md`,
+//!    `OUT/results.csv`, `OUT/report.json`, `OUT/rr_vs_distance.png` and `OUT/bev/`.
+//! 5. Prints Table 3 (RR per distance bin, normal criterion) and Table 1.
+//!
+//! The models are encoder checkpoints written by `apr train` from `configs/fcgf-synth.toml`
+//! and `configs/fcgf-apr-a-synth.toml`; `--models DIR` looks for them elsewhere.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use apr_data::{
+    AprPairConfig, Dataset, Pair, PairList, PoseSource, SequenceOptions, StartFrame, Step,
+    distill_apr,
+};
+use apr_sim::{SimConfig, Simulation, sequence_seed};
+use apr_train::eval::{EvalConfig, EvalMethod, EvalReport, NamedCriterion};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::eval::{
+    DatasetSource, Progress, load_encoder, print_tables, set_threads, write_outputs,
+};
+
+/// Frames of the demo's sequence: as the training data (`apr synth --frames 300`).
+pub const FRAMES: usize = 300;
+/// The shipped encoders, relative to `--models`: (method name, file, config that trained it).
+pub const MODELS: [(&str, &str, &str); 2] = [
+    ("FCGF", "fcgf-synth.safetensors", "configs/fcgf-synth.toml"),
+    (
+        "FCGF+APR(a)",
+        "fcgf-apr-a-synth.safetensors",
+        "configs/fcgf-apr-a-synth.toml",
+    ),
+];
+/// The distance bins [m].
+pub const BINS: [[f64; 2]; 5] = [
+    [5.0, 10.0],
+    [10.0, 20.0],
+    [20.0, 30.0],
+    [30.0, 40.0],
+    [40.0, 50.0],
+];
+
+/// Arguments of `apr demo`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Output folder (created; earlier demo files in it are overwritten).
+    #[arg(long, default_value = "runs/demo")]
+    pub out: PathBuf,
+    /// One pair per distance bin and a smaller RANSAC budget (about a minute).
+    #[arg(long)]
+    pub quick: bool,
+    /// Folder holding the shipped encoder checkpoints.
+    #[arg(long, default_value = "models")]
+    pub models: PathBuf,
+    /// Also evaluate the seeded, untrained encoder of the FCGF config (`FCGF untrained`).
+    #[arg(long)]
+    pub random_init: bool,
+    /// Pairs per distance bin (default 5; `--quick` 1).
+    #[arg(long)]
+    pub pairs_per_bin: Option<usize>,
+    /// RANSAC iteration budget [hypotheses] (default 100 000; `--quick` 50 000).
+    #[arg(long)]
+    pub ransac_iterations: Option<usize>,
+    /// World seed; with the default 0 and `--sequence 5` the sequence is the training data's
+    /// held-out test sequence 05.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Sequence index (its seed is `apr_sim::sequence_seed(seed, index)`).
+    #[arg(long, default_value_t = 5)]
+    pub sequence: usize,
+    /// Worker threads (default: rayon's default).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// `count` of `pairs`, evenly spread: the middle of each of `count` equal slices.
+fn spread<T: Clone>(pairs: &[T], count: usize) -> Vec<T> {
+    if pairs.len() <= count {
+        return pairs.to_vec();
+    }
+    (0..count)
+        .map(|k| pairs[((2 * k + 1) * pairs.len()) / (2 * count)].clone())
+        .collect()
+}
+
+/// The demo's pair rule for one bin: `configs/*-synth.toml`'s `data.pairs` with its range.
+fn pair_rule(bin: [f64; 2]) -> AprPairConfig {
+    AprPairConfig {
+        min_distance: bin[0],
+        max_distance: bin[1],
+        start: StartFrame::Position(0),
+        step: Step::Fixed(5),
+        seed: 0,
+        ..AprPairConfig::default()
+    }
+}
+
+fn check_models(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
+    MODELS
+        .iter()
+        .map(|(name, file, config)| {
+            let p = dir.join(file);
+            anyhow::ensure!(
+                p.is_file(),
+                "{} is missing: `apr demo` evaluates the encoders shipped in the repository \
+                 (written by `apr train --config {config}`, then copied from \
+                 runs/<name>/checkpoints/encoder.safetensors). Run the demo from the \
+                 repository root, or pass --models DIR",
+                p.display()
+            );
+            Ok((name.to_string(), p))
+        })
+        .collect()
+}
+
+/// Runs `apr demo`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    set_threads(args.threads)?;
+    let started = Instant::now();
+    let models = check_models(&args.models)?;
+    let mut methods = vec![EvalMethod::fpfh()];
+    let mut fcgf_config = None;
+    for (name, path) in &models {
+        let enc = load_encoder(path)?;
+        fcgf_config.get_or_insert_with(|| enc.config().clone());
+        methods.push(EvalMethod::encoder(name.clone(), enc));
+    }
+    if let (true, Some(config)) = (args.random_init, &fcgf_config) {
+        let untrained = apr_train::Encoder::random(config)?;
+        methods.push(EvalMethod::encoder("FCGF untrained", untrained));
+    }
+    let per_bin = args
+        .pairs_per_bin
+        .unwrap_or(if args.quick { 1 } else { 5 })
+        .max(1);
+    let iterations = args
+        .ransac_iterations
+        .unwrap_or(if args.quick { 50_000 } else { 100_000 });
+
+    // 1–2: plan the drive, distil the pairs from its poses.
+    let seq_seed = sequence_seed(args.seed, args.sequence);
+    let sim = Simulation::new(&SimConfig::hdl64e(), seq_seed, FRAMES)
+        .with_context(|| format!("planning sequence {} of seed {}", args.sequence, args.seed))?;
+    let centres: Vec<[f64; 3]> = sim
+        .lidar_poses()
+        .iter()
+        .map(|p| {
+            let t = p.translation.vector;
+            [t.x, t.y, t.z]
+        })
+        .collect();
+    let folder = format!("{:02}", args.sequence);
+    let list_name = args.sequence.to_string();
+    let mut pairs = Vec::new();
+    let mut per_bin_found = Vec::new();
+    for bin in BINS {
+        let all = distill_apr(&centres, &pair_rule(bin))?;
+        per_bin_found.push(all.len());
+        for d in spread(&all, per_bin) {
+            pairs.push(Pair {
+                sequence: list_name.clone(),
+                t0: d.t0 as u64,
+                t1: d.t1 as u64,
+            });
+        }
+    }
+    anyhow::ensure!(
+        !pairs.is_empty(),
+        "the drive of sequence {} (seed {}) gave no pair in any bin",
+        args.sequence,
+        args.seed
+    );
+    let mut frames: Vec<usize> = pairs
+        .iter()
+        .flat_map(|p| [p.t0 as usize, p.t1 as usize])
+        .collect();
+    frames.sort_unstable();
+    frames.dedup();
+    println!(
+        "apr demo: synthetic sequence {folder} of world seed {} (sequence seed {seq_seed}, {FRAMES} \
+         frames, HDL-64E; the held-out test sequence of `apr synth --seed 0`), {} pairs in {} \
+         distance bins ({} per bin of {:?} distilled), {} frames to simulate, {} methods, RANSAC \
+         budget {iterations} hypotheses",
+        args.seed,
+        pairs.len(),
+        BINS.len(),
+        per_bin,
+        per_bin_found,
+        frames.len(),
+        methods.len()
+    );
+
+    // 3: simulate the frames the pairs use.
+    let data = args.out.join("data");
+    let bar = ProgressBar::new(frames.len() as u64).with_style(
+        ProgressStyle::with_template(
+            "simulate [{bar:30}] {pos}/{len} frames {elapsed_precise} ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let t = Instant::now();
+    let summary = apr_sim::output::write_kitti_frames(&data, args.sequence, &sim, &frames, |i| {
+        bar.inc(1);
+        if bar.is_hidden()
+            && (bar.position().is_multiple_of(10) || bar.position() == frames.len() as u64)
+        {
+            eprintln!(
+                "simulated {}/{} frames (frame {i})",
+                bar.position(),
+                frames.len()
+            );
+        }
+    })
+    .with_context(|| format!("writing frames under {}", data.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "simulated {} frames ({:.0} points each) into {} in {:.0} s",
+        summary.num_frames,
+        summary.num_points as f64 / summary.num_frames.max(1) as f64,
+        summary.dir.display(),
+        t.elapsed().as_secs_f64()
+    );
+    let mut comments = vec![
+        "apr pair list".to_string(),
+        format!(
+            "dataset: {} (apr demo: sequence {folder} of `apr synth --seed {} --frames {FRAMES}`)",
+            data.display(),
+            args.seed
+        ),
+        format!("sequences: {folder}"),
+    ];
+    for bin in BINS {
+        comments.push(format!(
+            "rule: {} (at most {per_bin} pairs, evenly spread)",
+            pair_rule(bin).describe()
+        ));
+    }
+    let list = PairList::new(comments, pairs);
+    let pairs_csv = args.out.join("pairs.csv");
+    list.write(&pairs_csv)
+        .with_context(|| format!("writing {}", pairs_csv.display()))?;
+
+    // 4: evaluate.
+    let dataset = Dataset::kitti(
+        &data,
+        SequenceOptions {
+            pose_source: PoseSource::SemanticKitti,
+            frame_cache_capacity: 4,
+        },
+    );
+    let mut cfg = EvalConfig::default();
+    cfg.ransac.max_iterations = iterations;
+    cfg.bins = BINS.to_vec();
+    cfg.bin_criterion = NamedCriterion::Normal;
+    let t = Instant::now();
+    let mut source = DatasetSource::new(&dataset);
+    let mut progress = Progress::new("evaluate");
+    let report = apr_train::eval::evaluate(&methods, &list.pairs, &mut source, &cfg, &mut progress);
+    progress.finish();
+    let report: EvalReport = report?;
+    let eval_s = t.elapsed().as_secs_f64();
+    let model_args: Vec<String> = models
+        .iter()
+        .map(|(n, p)| format!("--weights \"{n}={}\"", p.display()))
+        .collect();
+    let reproduce = format!(
+        "apr eval {} --pairs {} --dataset {} --ransac-iterations {iterations}{} --out {}",
+        model_args.join(" "),
+        pairs_csv.display(),
+        data.display(),
+        if args.random_init {
+            " --random-init"
+        } else {
+            ""
+        },
+        args.out.join("eval").display()
+    );
+    let preamble = vec![
+        format!(
+            "Data: synthetic sequence {folder} of world seed {} ({FRAMES} frames, HDL-64E), \
+             simulated by `apr demo` into `{}`; pairs in `{}`",
+            args.seed,
+            data.display(),
+            pairs_csv.display()
+        ),
+        format!(
+            "Models: {}",
+            models
+                .iter()
+                .map(|(n, p)| format!("{n} = `{}`", p.display()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        format!("The same evaluation by hand: `{reproduce}`"),
+    ];
+    let written = write_outputs(&report, &args.out, &mut source, "apr demo", &preamble)?;
+
+    // 5: tell.
+    print_tables(&report);
+    println!(
+        "\nevaluated in {eval_s:.0} s, {:.0} s in all. Written under {}:\n  \
+         {}  (Table 1, Table 3, failures)\n  {}  (one row per pair and method)\n  {}\n  {}  \
+         (RR against distance)\n  {}  ({} bird's-eye views: best and worst pair per method)\n  \
+         {}  (the simulated frames)\n  {}",
+        started.elapsed().as_secs_f64(),
+        args.out.display(),
+        written.report_md.display(),
+        written.results_csv.display(),
+        written.report_json.display(),
+        written.chart_png.display(),
+        args.out.join("bev").display(),
+        written.bev.len(),
+        data.display(),
+        pairs_csv.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spread_takes_slice_middles() {
+        let v: Vec<usize> = (0..10).collect();
+        assert_eq!(spread(&v, 1), vec![5]);
+        assert_eq!(spread(&v, 2), vec![2, 7]);
+        assert_eq!(spread(&v, 5), vec![1, 3, 5, 7, 9]);
+        assert_eq!(spread(&v, 20), v);
+    }
+
+    #[test]
+    fn a_missing_model_names_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = check_models(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("fcgf-synth.safetensors is missing"), "{e}");
+        assert!(e.contains("configs/fcgf-synth.toml"), "{e}");
+    }
+}

@@ -1,0 +1,747 @@
+//! `apr eval`: registration recall of trained encoders on a pair list, against FPFH.
+//!
+//! ```text
+//! apr eval --run runs/fcgf-synth --dataset data/synth --sequences 05,06 --range 5,50
+//! apr eval --weights FCGF=models/fcgf-synth.safetensors \
+//!          --weights "FCGF+APR(a)=models/fcgf-apr-a-synth.safetensors" \
+//!          --pairs pairs.csv --dataset data/synth --out runs/eval-synth
+//! apr eval --weights ck.safetensors --config configs/fcgf-kitti.toml --pairs datasets/lokitti_50.csv
+//! ```
+//!
+//! Methods: FPFH (always, unless `--no-fpfh`), every `--run` (its
+//! `checkpoints/encoder.safetensors`, or `last.safetensors` while training runs; named by the
+//! run's config) and every `--weights [NAME=]CHECKPOINT` (named NAME or the file stem);
+//! `--random-init` adds each learned method's seeded initial weights (`NAME untrained`).
+//!
+//! Pairs: `--pairs LIST` (a CSV of `apr distill`), or `--range d1,d2` distilled with APR's rule
+//! over `--sequences` (default: the test split) with `--start` / `--stride` as `apr distill`.
+//! The dataset is `--dataset ROOT`, or the `data.root` of `--config` or of the first
+//! checkpoint's config (also the pose source).
+//!
+//! Per pair and method: descriptors of every voxel of both frames, nearest neighbours in
+//! feature space, RANSAC with the reference settings (0.3 m, n = 4, EdgeLength 0.9,
+//! Distance 0.3 m) and `--ransac-iterations` hypotheses (the reference: 4 000 000),
+//! `--sample-points 5000` for `test_fcgf.py`'s sampling mode, `--icp` to refine; RRE, RTE and
+//! the loose / normal / strict verdicts. Pairs that fail to load or register are failures in
+//! every table, never dropped.
+//!
+//! Writes into `--out` (default `RUN/eval` with one `--run`, else `runs/eval`):
+//! `pairs.csv` (the list evaluated), `results.csv` (one row per pair and method, columns in
+//! `apr_train::eval::report::CSV_COLUMNS`), `report.md` (Table 1 and Table 3 of the paper),
+//! `report.json` (everything, for scripts), `rr_vs_distance.png` (RR per distance bin, one
+//! line per method) and `bev/<method>-{best,worst}.png` (the source under the estimate in
+//! orange over the target in blue).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use apr_cloud::{PointCloud, Pose};
+use apr_data::{
+    AprPairConfig, Dataset, Pair, PairList, PairRule, Sequence, SequenceOptions, Splits,
+    StartFrame, Step, distill_dataset,
+};
+use apr_train::eval::{
+    EvalConfig, EvalMethod, EvalObserver, EvalReport, NamedCriterion, PairRecord, PairSource,
+    PairStatus, records_csv,
+};
+use apr_train::{Encoder, ExperimentConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::plot::{LineChart, Series};
+
+/// Arguments of `apr eval`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// A training run (its folder, or its name under `--runs-dir`); repeatable.
+    #[arg(long)]
+    pub run: Vec<String>,
+    /// An encoder checkpoint of `apr train`, optionally named: `NAME=PATH`; repeatable.
+    #[arg(long)]
+    pub weights: Vec<String>,
+    /// An experiment config giving the dataset (`data.root`, `data.pose_source`) when
+    /// `--dataset` is absent; its encoder must match the checkpoints'.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Pair list (CSV `sequence,t0,t1`, as `apr distill` writes).
+    #[arg(long, conflicts_with = "range")]
+    pub pairs: Option<PathBuf>,
+    /// Distil pairs for this distance range instead: `d1,d2` [m].
+    #[arg(long, value_parser = parse_range)]
+    pub range: Option<(f64, f64)>,
+    /// Dataset root.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Sequences for `--range`, comma-separated (default: the test split, KITTI 08–10).
+    #[arg(long, value_delimiter = ',')]
+    pub sequences: Vec<String>,
+    /// `--range`: start position (default: the reference's min(5·ψ·α, N/2)).
+    #[arg(long)]
+    pub start: Option<usize>,
+    /// `--range`: continue at t0 + STRIDE after a pair (default: t1 + 1).
+    #[arg(long)]
+    pub stride: Option<usize>,
+    /// Evaluate at most this many pairs, evenly spread over the list.
+    #[arg(long)]
+    pub max_pairs: Option<usize>,
+    /// Leave out the FPFH baseline.
+    #[arg(long)]
+    pub no_fpfh: bool,
+    /// Also evaluate each learned method's seeded, untrained initial weights.
+    #[arg(long)]
+    pub random_init: bool,
+    /// RANSAC iteration budget [hypotheses] (the reference: 4 000 000, never stopping early).
+    #[arg(long, default_value_t = 4_000_000)]
+    pub ransac_iterations: usize,
+    /// Match this many random voxels per cloud (`test_fcgf.py`: 5000) instead of all.
+    #[arg(long)]
+    pub sample_points: Option<usize>,
+    /// Refine each RANSAC estimate with point-to-plane ICP (0.6 m, 50 iterations).
+    #[arg(long)]
+    pub icp: bool,
+    /// Seed of RANSAC and the sampling (mixed with each pair's identity).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Folder of run directories (for `--run NAME`).
+    #[arg(long, default_value = "runs")]
+    pub runs_dir: PathBuf,
+    /// Worker threads (default: rayon's default).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+fn parse_range(s: &str) -> Result<(f64, f64), String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [a, b] = parts.as_slice() else {
+        return Err(format!("`{s}`: expected d1,d2 (e.g. 5,50)"));
+    };
+    let a: f64 = a.parse().map_err(|_| format!("`{a}` is not a number"))?;
+    let b: f64 = b.parse().map_err(|_| format!("`{b}` is not a number"))?;
+    if !(a.is_finite() && b.is_finite() && 0.0 <= a && a < b) {
+        return Err(format!("`{s}`: need 0 <= d1 < d2"));
+    }
+    Ok((a, b))
+}
+
+/// Sets the global thread pool once.
+pub fn set_threads(threads: Option<usize>) -> anyhow::Result<()> {
+    if let Some(n) = threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("setting up the thread pool")?;
+    }
+    Ok(())
+}
+
+/// Loads a checkpoint's encoder, naming the file in errors.
+pub fn load_encoder(path: &Path) -> anyhow::Result<Encoder> {
+    Encoder::load(path).with_context(|| format!("loading encoder weights {}", path.display()))
+}
+
+/// Appends `NAME untrained` methods for the learned methods with distinct initialisations
+/// (same encoder config and seed give the same weights: one is enough).
+pub fn add_untrained(methods: &mut Vec<EvalMethod>) -> anyhow::Result<()> {
+    let mut seen: Vec<(String, u64)> = Vec::new();
+    let mut extra = Vec::new();
+    for m in methods.iter() {
+        if let apr_train::eval::MethodKind::Encoder(enc) = &m.kind {
+            let c = enc.config();
+            let key = (
+                format!("{:?} {:?}", c.model.encoder, c.data.max_range),
+                c.seed,
+            );
+            if seen.contains(&key) {
+                continue;
+            }
+            seen.push(key);
+            extra.push(EvalMethod::encoder(
+                format!("{} untrained", m.name),
+                Encoder::random(c)?,
+            ));
+        }
+    }
+    methods.extend(extra);
+    Ok(())
+}
+
+/// Ground truths and frames of a dataset, sequences opened on first use.
+pub struct DatasetSource<'a> {
+    dataset: &'a Dataset,
+    sequences: HashMap<String, Result<Arc<Sequence>, String>>,
+}
+
+impl<'a> DatasetSource<'a> {
+    /// A source over `dataset`.
+    pub fn new(dataset: &'a Dataset) -> Self {
+        DatasetSource {
+            dataset,
+            sequences: HashMap::new(),
+        }
+    }
+
+    fn sequence(&mut self, name: &str) -> Result<Arc<Sequence>, String> {
+        let ds = self.dataset;
+        self.sequences
+            .entry(ds.canonical_name(name))
+            .or_insert_with(|| ds.open(name).map(Arc::new).map_err(|e| e.to_string()))
+            .clone()
+    }
+}
+
+impl PairSource for DatasetSource<'_> {
+    fn ground_truth(&mut self, pair: &Pair) -> Result<Pose, String> {
+        let seq = self.sequence(&pair.sequence)?;
+        let p0 = seq.require_position(pair.t0).map_err(|e| e.to_string())?;
+        let p1 = seq.require_position(pair.t1).map_err(|e| e.to_string())?;
+        Ok(seq.relative_pose(p0, p1))
+    }
+
+    fn frame(&mut self, sequence: &str, frame: u64) -> Result<Arc<PointCloud>, String> {
+        let seq = self.sequence(sequence)?;
+        let p = seq.require_position(frame).map_err(|e| e.to_string())?;
+        seq.frame(p).map_err(|e| e.to_string())
+    }
+}
+
+/// A progress bar over pairs × methods; without a terminal, one line per pair.
+pub struct Progress {
+    bar: ProgressBar,
+    methods: usize,
+    line: Vec<String>,
+}
+
+impl Progress {
+    /// A bar titled `prefix`.
+    pub fn new(prefix: &str) -> Self {
+        let bar = ProgressBar::new(0).with_style(
+            ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} registrations {elapsed_precise} ETA {eta} {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(prefix.to_string());
+        Progress {
+            bar,
+            methods: 1,
+            line: Vec::new(),
+        }
+    }
+
+    /// Removes the bar.
+    pub fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}
+
+fn verdict(r: &PairRecord) -> String {
+    match r.status {
+        PairStatus::Registered => format!(
+            "{} (RRE {:.2}°, RTE {:.2} m)",
+            if r.normal {
+                "ok"
+            } else if r.loose {
+                "loose only"
+            } else {
+                "FAIL"
+            },
+            r.rre_deg.unwrap_or(f64::NAN),
+            r.rte_m.unwrap_or(f64::NAN)
+        ),
+        s => s.name().to_string(),
+    }
+}
+
+impl EvalObserver for Progress {
+    fn on_start(&mut self, num_pairs: usize, methods: &[String]) {
+        self.methods = methods.len().max(1);
+        self.bar.set_length((num_pairs * methods.len()) as u64);
+        self.bar.reset_eta();
+    }
+
+    fn on_record(&mut self, r: &PairRecord) {
+        self.bar.inc(1);
+        self.bar.set_message(format!(
+            "{} {} {}->{}: {}",
+            r.method,
+            r.sequence,
+            r.t0,
+            r.t1,
+            verdict(r)
+        ));
+        if self.bar.is_hidden() {
+            self.line.push(format!("{} {}", r.method, verdict(r)));
+            if self.line.len() == self.methods {
+                eprintln!(
+                    "[{}/{}] pair {} {}->{} ({}): {}",
+                    self.bar.position() / self.methods as u64,
+                    self.bar.length().unwrap_or(0) / self.methods as u64,
+                    r.sequence,
+                    r.t0,
+                    r.t1,
+                    r.distance_m
+                        .map_or("no ground truth".to_string(), |d| format!("{d:.1} m")),
+                    self.line.join("; ")
+                );
+                self.line.clear();
+            }
+        }
+    }
+}
+
+/// What [`write_outputs`] wrote.
+#[derive(Debug, Clone)]
+pub struct Written {
+    /// Per-pair CSV.
+    pub results_csv: PathBuf,
+    /// Markdown report.
+    pub report_md: PathBuf,
+    /// JSON report.
+    pub report_json: PathBuf,
+    /// RR-against-distance chart.
+    pub chart_png: PathBuf,
+    /// Bird's-eye views.
+    pub bev: Vec<PathBuf>,
+}
+
+fn write(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    apr_cloud::io::write_atomic(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// File-name form of a method name.
+fn slug(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '-'
+            }
+        })
+        .collect();
+    s.split('-')
+        .filter(|p| !p.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
+}
+
+/// The RR-per-bin chart of a report.
+pub fn rr_chart(report: &EvalReport) -> LineChart {
+    let c = report.config.bin_criterion;
+    let crit = c.criterion();
+    let max_d = report
+        .config
+        .bins
+        .iter()
+        .map(|b| b[1])
+        .fold(0.0f64, f64::max)
+        .max(1.0);
+    LineChart {
+        title: format!(
+            "Registration recall by distance ({} criterion, {} deg / {} m)",
+            c.name(),
+            crit.max_rre_deg,
+            crit.max_rte_m
+        ),
+        x_label: "distance between the two LiDAR centres (m)".to_string(),
+        y_label: "RR (%)".to_string(),
+        x_range: (0.0, max_d),
+        y_range: (-4.0, 104.0),
+        x_ticks: report
+            .config
+            .bins
+            .iter()
+            .map(|b| (0.5 * (b[0] + b[1]), format!("[{}, {}]", b[0], b[1])))
+            .collect(),
+        y_ticks: vec![0.0, 20.0, 40.0, 60.0, 80.0, 100.0],
+        series: report
+            .methods
+            .iter()
+            .enumerate()
+            .map(|(i, m)| Series {
+                name: m.method.clone(),
+                color: apr_sim::bev::PALETTE[i % apr_sim::bev::PALETTE.len()],
+                points: m
+                    .bins
+                    .iter()
+                    .map(|b| (0.5 * (b.min_m + b.max_m), b.recall.map(|r| 100.0 * r)))
+                    .collect(),
+            })
+            .collect(),
+    }
+}
+
+/// The best and the worst registered pair of `method`: error measured as
+/// `max(RRE / 1.5°, RTE / 0.6 m)` (1 = the normal criterion's edge).
+pub fn best_and_worst<'r>(
+    report: &'r EvalReport,
+    method: &str,
+) -> Option<(&'r PairRecord, &'r PairRecord)> {
+    let score = |r: &PairRecord| {
+        let e = r.pose_error();
+        (e.rre_deg / 1.5).max(e.rte_m / 0.6)
+    };
+    let reg: Vec<&PairRecord> = report
+        .records
+        .iter()
+        .filter(|r| r.method == method && r.status == PairStatus::Registered)
+        .collect();
+    let best = reg
+        .iter()
+        .copied()
+        .min_by(|a, b| score(a).total_cmp(&score(b)))?;
+    let worst = reg
+        .iter()
+        .copied()
+        .max_by(|a, b| score(a).total_cmp(&score(b)))?;
+    Some((best, worst))
+}
+
+/// A bird's-eye view of a registered pair: the target in blue, the source under the estimate
+/// in orange, with a caption.
+fn bev_png(source: &mut dyn PairSource, r: &PairRecord, caption: &str) -> anyhow::Result<Vec<u8>> {
+    let est = r.estimate_pose().context("the pair has no estimate")?;
+    // Far returns are sparse and stretch the image: keep 50 m around each sensor.
+    let src = source
+        .frame(&r.sequence, r.t0)
+        .map_err(anyhow::Error::msg)?
+        .crop_sphere([0.0; 3], 50.0);
+    let tgt = source
+        .frame(&r.sequence, r.t1)
+        .map_err(anyhow::Error::msg)?
+        .crop_sphere([0.0; 3], 50.0);
+    let opts = apr_sim::bev::BevOptions {
+        resolution: 0.15,
+        max_pixels: 1400,
+        max_height: Some(4.0),
+        ..Default::default()
+    };
+    let img = apr_sim::bev::render(&[(&tgt, Pose::identity()), (&src, est)], &opts)?;
+    let mut cv = crate::plot::Canvas::from_rgb(img.width, img.height, img.rgb);
+    cv.label(8, 8, caption, 2, [240, 240, 240], [12, 12, 16]);
+    cv.label(
+        8,
+        8 + crate::plot::Canvas::text_height(2) + 12,
+        "target (blue), source under the estimate (orange)",
+        2,
+        [240, 240, 240],
+        [12, 12, 16],
+    );
+    cv.encode_png()
+}
+
+/// Writes `results.csv`, `report.md`, `report.json`, the chart and the bird's-eye views into
+/// `dir`.
+pub fn write_outputs(
+    report: &EvalReport,
+    dir: &Path,
+    source: &mut dyn PairSource,
+    title: &str,
+    preamble: &[String],
+) -> anyhow::Result<Written> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let w = Written {
+        results_csv: dir.join("results.csv"),
+        report_md: dir.join("report.md"),
+        report_json: dir.join("report.json"),
+        chart_png: dir.join("rr_vs_distance.png"),
+        bev: Vec::new(),
+    };
+    write(&w.results_csv, records_csv(&report.records).as_bytes())?;
+    let mut md = report.to_markdown(title, preamble);
+    md.push_str(
+        "\nFiles: `results.csv` (one row per pair and method), `report.json` (everything), \
+         `rr_vs_distance.png`, `bev/` (best and worst pair of each method).\n",
+    );
+    write(&w.report_md, md.as_bytes())?;
+    write(&w.report_json, report.to_json()?.as_bytes())?;
+    write(
+        &w.chart_png,
+        &rr_chart(report).render(1000, 600).encode_png()?,
+    )?;
+    let bev_dir = dir.join("bev");
+    std::fs::create_dir_all(&bev_dir).with_context(|| format!("creating {}", bev_dir.display()))?;
+    let mut w = w;
+    for m in &report.methods {
+        let Some((best, worst)) = best_and_worst(report, &m.method) else {
+            continue;
+        };
+        for (kind, r) in [("best", best), ("worst", worst)] {
+            let caption = format!(
+                "{} {kind}: sequence {} frames {} -> {}, {:.1} m apart, RRE {:.2} deg, RTE {:.2} m, {}",
+                m.method,
+                r.sequence,
+                r.t0,
+                r.t1,
+                r.distance_m.unwrap_or(f64::NAN),
+                r.rre_deg.unwrap_or(f64::NAN),
+                r.rte_m.unwrap_or(f64::NAN),
+                if r.strict {
+                    "strict ok"
+                } else if r.normal {
+                    "normal ok"
+                } else if r.loose {
+                    "loose ok"
+                } else {
+                    "failed"
+                }
+            );
+            let path = bev_dir.join(format!("{}-{kind}.png", slug(&m.method)));
+            match bev_png(source, r, &caption) {
+                Ok(png) => {
+                    write(&path, &png)?;
+                    w.bev.push(path);
+                }
+                Err(e) => tracing::warn!("bird's-eye view of {}: {e:#}", path.display()),
+            }
+        }
+    }
+    Ok(w)
+}
+
+fn open_run(run: &str, runs_dir: &Path) -> anyhow::Result<(String, PathBuf)> {
+    let dir = if Path::new(run).is_dir() {
+        PathBuf::from(run)
+    } else {
+        runs_dir.join(run)
+    };
+    let ck = dir.join("checkpoints");
+    let path = ["encoder.safetensors", "last.safetensors"]
+        .iter()
+        .map(|f| ck.join(f))
+        .find(|p| p.is_file())
+        .with_context(|| {
+            format!(
+                "{} holds neither encoder.safetensors nor last.safetensors",
+                ck.display()
+            )
+        })?;
+    let name = dir
+        .file_name()
+        .map_or_else(|| run.to_string(), |n| n.to_string_lossy().to_string());
+    Ok((name, path))
+}
+
+fn read_config(path: &Path) -> anyhow::Result<ExperimentConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(ExperimentConfig::from_toml_str(
+        &text,
+        &path.display().to_string(),
+    )?)
+}
+
+/// Prints the two tables to stdout.
+pub fn print_tables(report: &EvalReport) {
+    println!(
+        "\nTable 3: RR (%) per distance bin, {} criterion (successes/pairs)\n",
+        report.config.bin_criterion.label()
+    );
+    print!("{}", report.table3_markdown());
+    println!("\nTable 1: mean RRE (°) / RTE (cm) over accepted pairs, RR (%) over all pairs\n");
+    print!("{}", report.table1_markdown());
+    let failed: usize = report
+        .methods
+        .iter()
+        .map(|m| m.num_pairs - m.num_registered)
+        .sum();
+    if failed > 0 {
+        println!("\n{failed} registrations without an estimate count as failures (see report.md).");
+    }
+}
+
+/// Runs `apr eval`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    set_threads(args.threads)?;
+    let mut methods = Vec::new();
+    if !args.no_fpfh {
+        methods.push(EvalMethod::fpfh());
+    }
+    let mut learned: Vec<(String, PathBuf)> = Vec::new();
+    for r in &args.run {
+        learned.push(open_run(r, &args.runs_dir)?);
+    }
+    for w in &args.weights {
+        let (name, path) = match w.split_once('=') {
+            Some((n, p)) if !n.is_empty() => (n.to_string(), PathBuf::from(p)),
+            _ => {
+                let p = PathBuf::from(w);
+                let stem = p
+                    .file_stem()
+                    .map_or_else(|| w.clone(), |s| s.to_string_lossy().to_string());
+                (stem, p)
+            }
+        };
+        learned.push((name, path));
+    }
+    let config = args.config.as_deref().map(read_config).transpose()?;
+    let mut first_config: Option<ExperimentConfig> = None;
+    for (name, path) in &learned {
+        let enc = load_encoder(path)?;
+        if let Some(c) = &config
+            && (c.model.encoder != enc.config().model.encoder
+                || c.data.voxel_size != enc.config().data.voxel_size)
+        {
+            bail!(
+                "{}: its encoder (or data.voxel_size) differs from {}'s; the checkpoint's own \
+                 config is what it was trained with",
+                path.display(),
+                args.config.as_ref().expect("config given").display()
+            );
+        }
+        eprintln!("{name}: {}", path.display());
+        first_config.get_or_insert_with(|| enc.config().clone());
+        methods.push(EvalMethod::encoder(name.clone(), enc));
+    }
+    if args.random_init {
+        add_untrained(&mut methods)?;
+    }
+    anyhow::ensure!(
+        !methods.is_empty(),
+        "nothing to evaluate: give --run or --weights (or drop --no-fpfh)"
+    );
+    let data_config = config.as_ref().or(first_config.as_ref());
+    let root = match (&args.dataset, data_config) {
+        (Some(r), _) => r.clone(),
+        (None, Some(c)) => c.data.root.clone(),
+        (None, None) => bail!("give --dataset ROOT (no config names one)"),
+    };
+    let options = SequenceOptions {
+        pose_source: data_config.map_or(SequenceOptions::default().pose_source, |c| {
+            c.data.pose_source
+        }),
+        frame_cache_capacity: 4,
+    };
+    let dataset = Dataset::detect(&root, options)
+        .with_context(|| format!("opening dataset {}", root.display()))?;
+    let mut list = match (&args.pairs, args.range) {
+        (Some(p), _) => {
+            PairList::read(p).with_context(|| format!("reading pair list {}", p.display()))?
+        }
+        (None, Some((d1, d2))) => {
+            let sequences = if args.sequences.is_empty() {
+                Splits::default().test
+            } else {
+                args.sequences.clone()
+            };
+            let rule = PairRule::Apr(AprPairConfig {
+                min_distance: d1,
+                max_distance: d2,
+                start: args
+                    .start
+                    .map_or(StartFrame::Reference, StartFrame::Position),
+                step: args.stride.map_or(Step::AfterPartner, Step::Fixed),
+                ..AprPairConfig::default()
+            });
+            distill_dataset(&dataset, &sequences, &rule).context("distilling pairs")?
+        }
+        (None, None) => bail!("give --pairs LIST or --range d1,d2"),
+    };
+    if let Some(max) = args.max_pairs
+        && list.pairs.len() > max
+    {
+        list = list.every_nth(list.pairs.len().div_ceil(max.max(1)), max);
+    }
+    anyhow::ensure!(!list.pairs.is_empty(), "the pair list is empty");
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| match learned.as_slice() {
+            [_] if args.run.len() == 1 => open_run(&args.run[0], &args.runs_dir).map_or(
+                PathBuf::from("runs/eval"),
+                |(_, p)| {
+                    p.parent()
+                        .and_then(Path::parent)
+                        .map_or(PathBuf::from("runs/eval"), |d| d.join("eval"))
+                },
+            ),
+            _ => PathBuf::from("runs/eval"),
+        });
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    list.write(&out.join("pairs.csv"))
+        .with_context(|| format!("writing {}", out.join("pairs.csv").display()))?;
+
+    let mut cfg = EvalConfig::default();
+    cfg.ransac.max_iterations = args.ransac_iterations;
+    cfg.ransac.seed = args.seed;
+    cfg.sample_seed = args.seed;
+    cfg.sample_points = args.sample_points;
+    if args.icp {
+        cfg.icp = Some(apr_register::IcpConfig::default());
+    }
+    cfg.bin_criterion = NamedCriterion::Normal;
+    eprintln!(
+        "{} pairs from {}, {} methods; writing into {}",
+        list.pairs.len(),
+        dataset.root().display(),
+        methods.len(),
+        out.display()
+    );
+    let started = std::time::Instant::now();
+    let mut source = DatasetSource::new(&dataset);
+    let mut progress = Progress::new("eval");
+    let report = apr_train::eval::evaluate(&methods, &list.pairs, &mut source, &cfg, &mut progress);
+    progress.finish();
+    let report = report?;
+    let command: Vec<String> = std::env::args().collect();
+    let preamble = vec![
+        format!("Command: `{}`", command.join(" ")),
+        format!(
+            "Dataset: {} ({} pairs{})",
+            dataset.root().display(),
+            list.pairs.len(),
+            args.pairs
+                .as_ref()
+                .map_or(String::new(), |p| format!(" from {}", p.display()))
+        ),
+        format!(
+            "Methods: {}",
+            methods
+                .iter()
+                .map(|m| m.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    ];
+    let written = write_outputs(
+        &report,
+        &out,
+        &mut source,
+        "Registration evaluation",
+        &preamble,
+    )?;
+    print_tables(&report);
+    println!(
+        "\nevaluated in {:.0} s; wrote {}, {}, {}, {} and {} bird's-eye views under {}",
+        started.elapsed().as_secs_f64(),
+        written.report_md.display(),
+        written.results_csv.display(),
+        written.report_json.display(),
+        written.chart_png.display(),
+        written.bev.len(),
+        out.join("bev").display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_and_slugs() {
+        assert_eq!(parse_range("5,50"), Ok((5.0, 50.0)));
+        assert_eq!(parse_range(" 10 , 20 "), Ok((10.0, 20.0)));
+        assert!(parse_range("20,10").is_err());
+        assert!(parse_range("5").unwrap_err().contains("d1,d2"));
+        assert!(parse_range("a,3").unwrap_err().contains("`a`"));
+        assert_eq!(slug("FCGF+APR(a)"), "fcgf-apr-a");
+        assert_eq!(slug("FCGF untrained"), "fcgf-untrained");
+    }
+}
