@@ -332,11 +332,18 @@ pub struct WorldConfig {
     pub sidewalk_width: [f64; 2],
     /// Kerb height: sidewalk surface above the road [m].
     pub kerb_height: [f64; 2],
+    /// Cross-fall of the carriageway, from the crown on its centreline down to the kerbs, so
+    /// that rain drains to the gutters [1] (0.025 = 2.5 %, the usual urban value). The ego car
+    /// rolls with it, and the far side of the street lies lower than the near side.
+    pub road_camber: f64,
     /// Streets at least this wide (half width) get kerbside parking on both sides [m]; the
     /// ego lane (`lane_offset` right of the centreline) must keep clear of the parked cars.
     pub parking_min_half_width: f64,
     /// Probability that a parking slot holds a car [1].
     pub parked_car_probability: f64,
+    /// Share of LiDAR rays a car window lets through (clear glass passes most near-infrared
+    /// light; the rest is returned by the pane) [1].
+    pub window_transmission: f64,
     /// Width of a lot along the street [m].
     pub lot_width: [f64; 2],
     /// Probability that a lot holds a building (otherwise a garden or open ground) [1].
@@ -391,8 +398,10 @@ impl Default for WorldConfig {
             road_half_width: [4.0, 6.5],
             sidewalk_width: [2.0, 4.0],
             kerb_height: [0.10, 0.16],
+            road_camber: 0.025,
             parking_min_half_width: 5.3,
             parked_car_probability: 0.55,
+            window_transmission: 0.8,
             lot_width: [10.0, 22.0],
             building_probability: 0.75,
             building_setback: [1.0, 7.0],
@@ -454,8 +463,17 @@ impl WorldConfig {
         range("world.road_half_width", self.road_half_width, 2.5)?;
         range("world.sidewalk_width", self.sidewalk_width, 0.5)?;
         range("world.kerb_height", self.kerb_height, 0.0)?;
+        non_negative("world.road_camber", self.road_camber)?;
+        if self.road_camber > 0.08 {
+            return Err(Error::config(
+                "world.road_camber",
+                self.road_camber,
+                "must be at most 0.08 (8 %)",
+            ));
+        }
         non_negative("world.parking_min_half_width", self.parking_min_half_width)?;
         probability("world.parked_car_probability", self.parked_car_probability)?;
+        probability("world.window_transmission", self.window_transmission)?;
         range("world.lot_width", self.lot_width, 4.0)?;
         probability("world.building_probability", self.building_probability)?;
         range("world.building_setback", self.building_setback, 0.0)?;

@@ -16,14 +16,18 @@
 //!
 //! # The world
 //! Junctions on a jittered grid, straight and curved (quadratic Bézier) streets between them,
-//! some removed to make T-junctions. Each street has a carriageway, kerbside parking strips
-//! if wide enough, kerbs and sidewalks, street lights, signs and street trees; beyond the
+//! some removed to make T-junctions. Each street has a carriageway crowned on its centreline
+//! (a cross-fall down to the kerbs, so the car rolls with it and the far side lies lower),
+//! kerbside parking strips if wide enough, kerbs and sidewalks, street lights, signs and
+//! street trees; beyond the
 //! sidewalks, lots with fences, walls or hedges and buildings of varied width, depth, height
 //! and setback (some with a front wing, a gable roof or a set-back top storey) or gardens.
 //! Trees fill back yards and the countryside. The terrain is a heightfield with a tilt, long
 //! waves and small bumps off the road. Parked cars are sedans, hatchbacks, SUVs and vans built
-//! from boxes and wheel cylinders. Moving cars are optional ([`TrafficConfig`], off by
-//! default) and do not interact with the ego car. Classes: [`Class`] (SemanticKITTI ids).
+//! from boxes and wheel cylinders; their windows let most rays through (to the interior or
+//! out through the far window), the roof and body do not. Moving cars are optional
+//! ([`TrafficConfig`], off by default) and do not interact with the ego car. Classes:
+//! [`Class`] (SemanticKITTI ids).
 //!
 //! # Determinism
 //! A seed gives byte-identical files for any number of threads: generation is serial from

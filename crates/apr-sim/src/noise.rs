@@ -12,7 +12,7 @@ use rand::{Rng, RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// `u64` draws each ray consumes.
-pub(crate) const DRAWS_PER_RAY: u64 = 4;
+pub(crate) const DRAWS_PER_RAY: u64 = 6;
 const WORDS_PER_RAY: u128 = 2 * DRAWS_PER_RAY as u128;
 
 /// A standard normal deviate (Box–Muller) from `rng`.

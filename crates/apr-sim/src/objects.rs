@@ -16,7 +16,8 @@ use crate::label::Class;
 use crate::shape::Primitive;
 use crate::terrain::Terrain;
 
-/// A car body made of a lower box, a cabin box and four wheels.
+/// A car body made of a lower box, a cabin box (the glasshouse: windows around, the roof on
+/// top) and four wheels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct CarBody {
     /// Overall length [m].
@@ -131,18 +132,21 @@ impl CarBody {
             instance,
         ));
         let ch = 0.5 * (self.cabin_top - self.body_top);
-        out.push(Primitive::cuboid(
-            [
-                (0.5 * self.cabin_length) as f32,
-                (0.5 * self.cabin_width) as f32,
-                ch as f32,
-            ],
-            at(self.cabin_offset, 0.0, self.body_top + ch),
-            class,
-            // Windows: dark glass.
-            0.08,
-            instance,
-        ));
+        out.push(
+            Primitive::cuboid(
+                [
+                    (0.5 * self.cabin_length) as f32,
+                    (0.5 * self.cabin_width) as f32,
+                    ch as f32,
+                ],
+                at(self.cabin_offset, 0.0, self.body_top + ch),
+                class,
+                // The roof; the windows around it are glass (`crate::world` casts through them).
+                paint,
+                instance,
+            )
+            .with_windows(),
+        );
         let wx = 0.5 * self.length - 0.85;
         let wy = 0.5 * self.width - 0.12;
         for (sx, sy) in [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)] {

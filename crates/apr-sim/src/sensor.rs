@@ -8,7 +8,10 @@
 //!
 //! Per ray, in this order:
 //! 1. rays that hit the ego car's boxes are dropped (the car's own points are removed);
-//! 2. the nearest surface (terrain, static objects, moving cars) within `max_range`;
+//! 2. the nearest surface (terrain, static objects, moving cars) within `max_range`; a car
+//!    window lets the ray through with probability `world.window_transmission` (one draw per
+//!    pane, two panes at most), so rays cross cars' glasshouses to what lies beyond or come
+//!    down on their interiors;
 //! 3. porous surfaces (vegetation): the return comes from an exponentially distributed depth
 //!    (mean `vegetation_penetration`, at most three times that) inside the volume;
 //! 4. range noise `N(0, range_noise_std²)`; returns outside `[min_range, max_range]` dropped;
@@ -30,7 +33,7 @@ use apr_cloud::{PointCloud, Pose};
 use crate::config::SensorConfig;
 use crate::label::pack_label;
 use crate::noise::{RayNoise, box_muller, ray_uniforms};
-use crate::world::{DynamicScene, World};
+use crate::world::{DynamicScene, Panes, World};
 
 /// One simulated frame.
 #[derive(Debug, Clone)]
@@ -155,10 +158,11 @@ impl Sensor {
                     }
                     let ds = self.dirs[ray];
                     let dw = [0, 1, 2].map(|i| r[i][0] * ds[0] + r[i][1] * ds[1] + r[i][2] * ds[2]);
-                    let mut hit = world.cast_in(&view, origin, dw, max_range);
+                    let mut panes = Panes::new([u[4], u[5]], world.window_transmission());
+                    let mut hit = world.cast_in(&view, origin, dw, max_range, &mut panes);
                     if let Some(dynamic) = dynamic {
                         let bound = hit.map_or(max_range, |h| h.distance);
-                        if let Some(h) = dynamic.cast(origin, dw, bound) {
+                        if let Some(h) = dynamic.cast(origin, dw, bound, &mut panes) {
                             hit = Some(h);
                         }
                     }

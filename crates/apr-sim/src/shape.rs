@@ -32,6 +32,23 @@ pub(crate) struct Primitive {
     pub reflectivity: f32,
     /// Instance id written into the label's upper 16 bits (0 for stuff classes).
     pub instance: u16,
+    /// A car's glasshouse (cuboids only): its top face is the roof, of reflectivity
+    /// `reflectivity`; its other faces are windows, which rays may pass through
+    /// ([`Primitive::passage`]).
+    pub glazed: bool,
+}
+
+/// How a ray crosses a cuboid (local frame of the cuboid).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Passage {
+    /// Local axis of the face the ray enters through (0 = x, 1 = y, 2 = z).
+    pub entry_axis: usize,
+    /// Distance along the ray to the exit [m].
+    pub t_exit: f32,
+    /// Local axis of the face the ray leaves through.
+    pub exit_axis: usize,
+    /// World-frame outward unit normal of the exit face.
+    pub exit_normal: GVec,
 }
 
 impl Primitive {
@@ -48,6 +65,19 @@ impl Primitive {
             class,
             reflectivity,
             instance,
+            glazed: false,
+        }
+    }
+
+    /// The same primitive as a glasshouse (see [`Primitive::glazed`]).
+    pub(crate) fn with_windows(self) -> Primitive {
+        debug_assert!(
+            matches!(self.shape, Shape::Cuboid(_)),
+            "only cuboids are glazed"
+        );
+        Primitive {
+            glazed: true,
+            ..self
         }
     }
 
@@ -65,6 +95,7 @@ impl Primitive {
             class,
             reflectivity,
             instance,
+            glazed: false,
         }
     }
 
@@ -81,6 +112,7 @@ impl Primitive {
             class,
             reflectivity,
             instance,
+            glazed: false,
         }
     }
 
@@ -121,6 +153,49 @@ impl Primitive {
                     .map(|(t, n)| (t, self.pose.rotation * n))
             }
         }
+    }
+
+    /// How the (unit-direction) ray crosses this cuboid: entry and exit faces and the exit
+    /// distance; `None` for other shapes or when the ray misses the box.
+    pub(crate) fn passage(&self, ray: &Ray) -> Option<Passage> {
+        let Shape::Cuboid(c) = &self.shape else {
+            return None;
+        };
+        let local = ray.inverse_transform_by(&self.pose);
+        let (o, d, h) = (local.origin, local.dir, c.half_extents);
+        let (mut t_in, mut t_out) = (f32::NEG_INFINITY, f32::INFINITY);
+        let (mut entry_axis, mut exit_axis, mut exit_sign) = (0, 0, 1.0f32);
+        for a in 0..3 {
+            if d[a].abs() < 1e-12 {
+                if o[a].abs() > h[a] {
+                    return None;
+                }
+                continue;
+            }
+            let inv = 1.0 / d[a];
+            let (t0, t1) = ((-h[a] - o[a]) * inv, (h[a] - o[a]) * inv);
+            let (near, far) = (t0.min(t1), t0.max(t1));
+            if near > t_in {
+                t_in = near;
+                entry_axis = a;
+            }
+            if far < t_out {
+                t_out = far;
+                exit_axis = a;
+                exit_sign = d[a].signum();
+            }
+        }
+        if t_in > t_out || t_out < 0.0 {
+            return None;
+        }
+        let mut n = GVec::ZERO;
+        n[exit_axis] = exit_sign;
+        Some(Passage {
+            entry_axis,
+            t_exit: t_out,
+            exit_axis,
+            exit_normal: self.pose.rotation * n,
+        })
     }
 
     /// Distance from `p` to the primitive's surface [m] (also from inside).

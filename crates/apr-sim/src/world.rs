@@ -42,6 +42,50 @@ const WALL_SHARE: f64 = 0.2;
 const STEEP: f32 = 0.14;
 /// Extra terrain beyond the populated land, so that long rays still meet the ground [m].
 const TERRAIN_MARGIN: f64 = 100.0;
+/// Diffuse reflectivity of a car window that returns a ray [1].
+const WINDOW_REFLECTIVITY: f32 = 0.08;
+/// Diffuse reflectivity of a car's interior seen through its windows [1].
+const INTERIOR_REFLECTIVITY: f32 = 0.1;
+/// Step past a window a ray has left through, before casting on [m].
+const PANE_STEP: f32 = 1e-3;
+
+/// Window panes a ray can pass through (the draws [`Panes`] holds).
+pub(crate) const PANES: usize = 2;
+
+/// Whether a ray passes through the car windows it meets: one uniform draw per pane, in the
+/// order the ray meets them, each letting it through with probability `transmission`. Once
+/// the draws are used up, further panes return the ray.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Panes {
+    u: [f64; PANES],
+    next: usize,
+    transmission: f64,
+}
+
+impl Panes {
+    /// Panes decided by the uniforms `u` in [0, 1).
+    pub(crate) fn new(u: [f64; PANES], transmission: f64) -> Panes {
+        Panes {
+            u,
+            next: 0,
+            transmission,
+        }
+    }
+
+    /// Windows that return every ray.
+    pub(crate) fn opaque() -> Panes {
+        Panes::new([1.0; PANES], 0.0)
+    }
+
+    /// Whether the next pane lets the ray through.
+    fn pass(&mut self) -> bool {
+        let Some(&u) = self.u.get(self.next) else {
+            return false;
+        };
+        self.next += 1;
+        u < self.transmission
+    }
+}
 
 /// What a ray hit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -67,6 +111,7 @@ pub struct World {
     pub(crate) terrain: Terrain,
     scene: Scene,
     num_instances: u16,
+    window_transmission: f64,
 }
 
 impl World {
@@ -124,6 +169,7 @@ impl World {
             terrain,
             scene,
             num_instances: next_instance - 1,
+            window_transmission: cfg.window_transmission,
         })
     }
 
@@ -185,21 +231,42 @@ impl World {
     }
 
     /// The first surface along the ray from `origin` in unit direction `dir` (world frame)
-    /// within `max_range` [m].
+    /// within `max_range` [m]. Car windows count as opaque here; the sensor lets rays pass
+    /// through them at random ([`crate::config::WorldConfig::window_transmission`]).
     pub fn cast(&self, origin: [f32; 3], dir: [f32; 3], max_range: f32) -> Option<Hit> {
+        self.cast_with(origin, dir, max_range, &mut Panes::opaque())
+    }
+
+    /// [`World::cast`] through the town's BVH, deciding at each window with `panes`.
+    pub(crate) fn cast_with(
+        &self,
+        origin: [f32; 3],
+        dir: [f32; 3],
+        max_range: f32,
+        panes: &mut Panes,
+    ) -> Option<Hit> {
         let ray = Ray::new(GVec::from(origin), GVec::from(dir));
+        let objects = |bound: f32, panes: &mut Panes| {
+            self.scene
+                .trace(|r, b| self.scene.first(r, b), &ray, bound, panes)
+        };
         // Steep rays meet the ground soon: cast the ground first, and its distance bounds the
         // BVH walk. Shallow rays usually meet an object first: cast the objects first, and
         // their distance bounds the (otherwise long) ground walk.
         if dir[2] < -STEEP {
             let ground = self.cast_ground(origin, dir, max_range);
             let bound = ground.map_or(max_range, |h| h.distance);
-            self.scene.cast(&ray, bound).or(ground)
+            objects(bound, panes).or(ground)
         } else {
-            let object = self.scene.cast(&ray, max_range);
+            let object = objects(max_range, panes);
             let bound = object.map_or(max_range, |h| h.distance);
             self.cast_ground(origin, dir, bound).or(object)
         }
+    }
+
+    /// The share of rays a car window lets through [1].
+    pub(crate) fn window_transmission(&self) -> f64 {
+        self.window_transmission
     }
 
     /// The town as seen from `origin` up to `range` [m], for casting many rays from there.
@@ -209,13 +276,14 @@ impl World {
         view
     }
 
-    /// [`World::cast`] for a ray from `view`'s origin: the same hit, found faster.
+    /// [`World::cast_with`] for a ray from `view`'s origin: the same hit, found faster.
     pub(crate) fn cast_in(
         &self,
         view: &View,
         origin: [f32; 3],
         dir: [f32; 3],
         max_range: f32,
+        panes: &mut Panes,
     ) -> Option<Hit> {
         let ray = Ray::new(GVec::from(origin), GVec::from(dir));
         let sector = sector_of(dir[0], dir[1]);
@@ -225,12 +293,20 @@ impl World {
                 .cast_seen(&view.horizon, sector, origin, dir, bound);
             hit.map(|(t, n)| self.ground_hit(origin, dir, t, n))
         };
+        let objects = |bound: f32, panes: &mut Panes| {
+            self.scene.trace(
+                |r, b| self.scene.first_in(view, sector, r, b),
+                &ray,
+                bound,
+                panes,
+            )
+        };
         if dir[2] < -STEEP {
             let ground = ground(max_range);
             let bound = ground.map_or(max_range, |h| h.distance);
-            self.scene.cast_in(view, sector, &ray, bound).or(ground)
+            objects(bound, panes).or(ground)
         } else {
-            let object = self.scene.cast_in(view, sector, &ray, max_range);
+            let object = objects(max_range, panes);
             let bound = object.map_or(max_range, |h| h.distance);
             ground(bound).or(object)
         }
@@ -308,8 +384,8 @@ impl Scene {
         &self.prims[a as usize..b as usize]
     }
 
-    /// The first primitive hit within `bound`, with its normal.
-    pub(crate) fn cast(&self, ray: &Ray, bound: f32) -> Option<Hit> {
+    /// The nearest primitive the ray meets within `bound`: distance and primitive index.
+    pub(crate) fn first(&self, ray: &Ray, bound: f32) -> Option<(f32, u32)> {
         if self.objects.is_empty() {
             return None;
         }
@@ -326,23 +402,75 @@ impl Scene {
             }
             found
         })?;
-        let mut best: Option<(f32, GVec, &Primitive)> = None;
-        for p in self.object(leaf) {
+        let [a, b] = self.objects[leaf as usize];
+        let mut best: Option<(f32, u32)> = None;
+        for k in a..b {
             let limit = best.map_or(bound, |b| b.0);
-            if let Some((t, n)) = p.cast_with_normal(ray, limit)
+            if let Some(t) = self.prims[k as usize].cast(ray, limit)
                 && best.is_none_or(|b| t < b.0)
             {
-                best = Some((t, n, p));
+                best = Some((t, k));
             }
         }
-        let (t, n, p) = best?;
-        Some(Hit {
-            distance: t,
-            normal: n.into(),
-            class: p.class,
-            reflectivity: p.reflectivity,
-            instance: p.instance,
-        })
+        best
+    }
+
+    /// The first surface along `ray` within `bound`, where `first` finds the nearest
+    /// primitive along a ray within a bound ([`Scene::first`] or [`Scene::first_in`]).
+    ///
+    /// A ray that meets a car's window goes on if `panes` lets it ([`Panes`]): inside the
+    /// glasshouse it leaves through the far window (a second pane) and continues beyond, or
+    /// comes down on the interior (seats, dashboard: the top of the lower body) or up against
+    /// the roof. A pane that does not let it through returns the ray.
+    pub(crate) fn trace(
+        &self,
+        first: impl Fn(&Ray, f32) -> Option<(f32, u32)>,
+        ray: &Ray,
+        bound: f32,
+        panes: &mut Panes,
+    ) -> Option<Hit> {
+        let mut t0 = 0.0f32;
+        let mut r = *ray;
+        loop {
+            let (_, k) = first(&r, bound - t0)?;
+            let p = &self.prims[k as usize];
+            let (t, n) = p.cast_with_normal(&r, bound - t0)?;
+            let hit = |t: f32, n: GVec, reflectivity: f32| Hit {
+                distance: t0 + t,
+                normal: n.into(),
+                class: p.class,
+                reflectivity,
+                instance: p.instance,
+            };
+            if !p.glazed {
+                return Some(hit(t, n, p.reflectivity));
+            }
+            // The roof (the top face) or a ray that misses the box: opaque.
+            let Some(pass) = p.passage(&r).filter(|q| q.entry_axis != 2) else {
+                return Some(hit(t, n, p.reflectivity));
+            };
+            if !panes.pass() {
+                return Some(hit(t, n, WINDOW_REFLECTIVITY));
+            }
+            let back = -pass.exit_normal;
+            if pass.exit_axis == 2 {
+                let reflectivity = if pass.exit_normal.z < 0.0 {
+                    INTERIOR_REFLECTIVITY
+                } else {
+                    p.reflectivity
+                };
+                return (t0 + pass.t_exit <= bound).then(|| hit(pass.t_exit, back, reflectivity));
+            }
+            if !panes.pass() {
+                return (t0 + pass.t_exit <= bound)
+                    .then(|| hit(pass.t_exit, back, WINDOW_REFLECTIVITY));
+            }
+            t0 += pass.t_exit + PANE_STEP;
+            if t0 >= bound {
+                return None;
+            }
+            r = Ray::new(ray.origin + ray.dir * t0, ray.dir);
+        }
     }
 }
 
@@ -406,28 +534,29 @@ impl Scene {
         }
     }
 
-    /// [`Scene::cast`] for a ray from the view's origin, through its sector's BVH.
-    pub(crate) fn cast_in(&self, view: &View, sector: usize, ray: &Ray, bound: f32) -> Option<Hit> {
-        debug_assert!(
-            (ray.origin.x - view.origin[0]).abs() < 1e-3
-                && (ray.origin.y - view.origin[1]).abs() < 1e-3
-        );
+    /// [`Scene::first`] for a ray from the view's origin (or from a point further along such
+    /// a ray), through its sector's BVH.
+    pub(crate) fn first_in(
+        &self,
+        view: &View,
+        sector: usize,
+        ray: &Ray,
+        bound: f32,
+    ) -> Option<(f32, u32)> {
+        debug_assert!({
+            // The ray lies on a ray from the view's origin: its 2-D cross product with the
+            // offset from the origin vanishes.
+            let (dx, dy) = (ray.origin.x - view.origin[0], ray.origin.y - view.origin[1]);
+            (dx * ray.dir.y - dy * ray.dir.x).abs() < 1e-2
+        });
         let (bvh, prims) = &view.sectors[sector];
         if prims.is_empty() {
             return None;
         }
-        let (leaf, _) = bvh.cast_ray(ray, bound, |leaf, best| {
+        let (leaf, t) = bvh.cast_ray(ray, bound, |leaf, best| {
             self.prims[prims[leaf as usize] as usize].cast(ray, best)
         })?;
-        let p = &self.prims[prims[leaf as usize] as usize];
-        let (t, n) = p.cast_with_normal(ray, bound)?;
-        Some(Hit {
-            distance: t,
-            normal: n.into(),
-            class: p.class,
-            reflectivity: p.reflectivity,
-            instance: p.instance,
-        })
+        Some((t, prims[leaf as usize]))
     }
 }
 
@@ -444,13 +573,23 @@ impl DynamicScene {
         }
     }
 
-    pub(crate) fn cast(&self, origin: [f32; 3], dir: [f32; 3], bound: f32) -> Option<Hit> {
+    /// The first moving surface within `bound`, through windows as `panes` decides.
+    pub(crate) fn cast(
+        &self,
+        origin: [f32; 3],
+        dir: [f32; 3],
+        bound: f32,
+        panes: &mut Panes,
+    ) -> Option<Hit> {
         let ray = Ray::new(GVec::from(origin), GVec::from(dir));
-        self.scene.cast(&ray, bound)
+        self.scene
+            .trace(|r, b| self.scene.first(r, b), &ray, bound, panes)
     }
 }
 
-/// Heights: a large-scale tilt, three long waves, and small bumps off the carriageways.
+/// Heights: a large-scale tilt, three long waves, small bumps off the carriageways, and the
+/// carriageways' camber (raised by `road_camber` × the distance inside the kerb line, so the
+/// crown is on the centreline and the gutters are level with the land beyond).
 fn make_terrain(
     cfg: &WorldConfig,
     rng: &mut ChaCha8Rng,
@@ -485,8 +624,11 @@ fn make_terrain(
             }
             // Draw for every vertex so the stream does not depend on the road layout.
             let bump = gaussian(rng) * cfg.terrain_roughness;
-            if roads.get(x, y).margin > 0.6 {
+            let road = roads.get(x, y);
+            if road.margin > 0.6 {
                 z += bump;
+            } else if road.margin < 0.0 {
+                z -= cfg.road_camber * f64::from(road.margin);
             }
             h.push(z as f32);
         }
@@ -1005,6 +1147,134 @@ mod tests {
     }
 
     #[test]
+    fn carriageways_are_crowned_on_their_centrelines() {
+        let cfg = WorldConfig {
+            terrain_roughness: 0.0,
+            ..small()
+        };
+        let flat = World::generate(
+            &WorldConfig {
+                road_camber: 0.0,
+                ..cfg.clone()
+            },
+            3,
+        )
+        .unwrap();
+        let w = World::generate(&cfg, 3).unwrap();
+        let mut checked = 0;
+        for (e, s) in w.network.streets.iter().enumerate() {
+            let len = s.line.length();
+            for k in 1..8 {
+                let at = len * f64::from(k) / 8.0;
+                let (p, _) = s.line.at(at);
+                // Away from junctions only, where no other street is nearer.
+                let out = s
+                    .line
+                    .offset_point(at, s.half_width + s.sidewalk_width + 3.0);
+                if usize::from(w.roads.get(p[0], p[1]).street) != e
+                    || w.roads.get(out[0], out[1]).margin < 3.0
+                {
+                    continue;
+                }
+                let raise = |q: V2| w.ground_height(q[0], q[1]) - flat.ground_height(q[0], q[1]);
+                let crown = raise(p);
+                let kerbs =
+                    [1.0, -1.0].map(|side| raise(s.line.offset_point(at, side * s.half_width)));
+                let beyond = raise(out);
+                // The heightfield's 2 m triangles blunt the crown a little.
+                let want = cfg.road_camber * s.half_width;
+                assert!(
+                    crown > 0.7 * want && crown <= want + 1e-6,
+                    "crown {crown} m, want about {want} m"
+                );
+                for k in kerbs {
+                    assert!(k < 0.35 * want, "kerb raised by {k} m (crown {want} m)");
+                }
+                assert!(beyond.abs() < 1e-9, "land beyond raised by {beyond} m");
+                checked += 1;
+            }
+        }
+        assert!(checked > 20, "{checked}");
+    }
+
+    #[test]
+    fn rays_pass_through_car_windows_but_not_roofs() {
+        use nalgebra::Isometry3;
+        use parry3d::math::Pose as GPose;
+        // One sedan along +x at the origin and a wall 6 m to its left.
+        let body = objects::CAR_BODIES[0];
+        let mut prims = Vec::new();
+        body.primitives(&Isometry3::identity(), Class::Car, 0.4, 7, &mut prims);
+        let car_end = prims.len() as u32;
+        let wall = Primitive::cuboid(
+            [10.0, 0.2, 3.0],
+            GPose::from_translation(GVec::new(0.0, 6.0, 1.5)),
+            Class::Building,
+            0.5,
+            0,
+        );
+        prims.push(wall);
+        let scene = Scene::new(prims, vec![[0, car_end], [car_end, car_end + 1]]);
+        let first = |r: &Ray, b: f32| scene.first(r, b);
+        // From 3 m to the car's right, 1.25 m up: through both side windows to the wall.
+        let through = Ray::new(GVec::new(0.0, -3.0, 1.25), GVec::Y);
+        let pass = [0.0, 0.0];
+        let hit = scene
+            .trace(first, &through, 50.0, &mut Panes::new(pass, 0.8))
+            .unwrap();
+        assert_eq!(hit.class, Class::Building);
+        assert!((hit.distance - 8.8).abs() < 1e-3, "{hit:?}");
+        // A pane that returns the ray: the near window, then (second draw) the far one.
+        let near = scene
+            .trace(first, &through, 50.0, &mut Panes::opaque())
+            .unwrap();
+        let half_cabin = 0.5 * body.cabin_width as f32;
+        assert_eq!((near.class, near.instance), (Class::Car, 7));
+        assert!((near.distance - (3.0 - half_cabin)).abs() < 1e-3);
+        assert_eq!(near.reflectivity, WINDOW_REFLECTIVITY);
+        let far = scene
+            .trace(first, &through, 50.0, &mut Panes::new([0.0, 0.9], 0.8))
+            .unwrap();
+        assert!((far.distance - (3.0 + half_cabin)).abs() < 1e-3, "{far:?}");
+        assert!(
+            far.normal[1] < -0.99,
+            "the far pane's inner side faces the ray"
+        );
+        // Descending through the near window onto the interior (the lower body's top).
+        let d = GVec::new(0.0, 1.0, -0.3).normalize();
+        let down = scene
+            .trace(
+                first,
+                &Ray::new(GVec::new(0.0, -3.0, 1.9), d),
+                50.0,
+                &mut Panes::new(pass, 0.8),
+            )
+            .unwrap();
+        assert_eq!(down.reflectivity, INTERIOR_REFLECTIVITY);
+        let z = 1.9 + d.z * down.distance;
+        assert!(
+            (f64::from(z) - body.body_top).abs() < 1e-3,
+            "{down:?} at z = {z}"
+        );
+        // The roof is opaque whatever the draws.
+        let roof = Ray::new(
+            GVec::new(0.0, -3.0, 3.0),
+            GVec::new(0.0, 3.0, -1.6).normalize(),
+        );
+        let hit = scene
+            .trace(first, &roof, 50.0, &mut Panes::new(pass, 1.0))
+            .unwrap();
+        assert_eq!(hit.reflectivity, 0.4);
+        assert!(hit.normal[2] > 0.99);
+        // Bounds hold after a pass: the wall lies beyond 8 m.
+        assert!(
+            scene
+                .trace(first, &through, 8.0, &mut Panes::new(pass, 0.8))
+                .is_none()
+        );
+    }
+
+    #[test]
     fn same_seed_same_town_other_seed_other_town() {
         let a = World::generate(&small(), 7).unwrap();
         let b = World::generate(&small(), 7).unwrap();
@@ -1094,7 +1364,14 @@ mod tests {
             let az = k as f32 * 0.77 + 0.001 * k as f32;
             let el = (-30.0 + 40.0 * ((k * 37 % 1000) as f32 / 1000.0)).to_radians();
             let d = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
-            match (w.cast(o, d, 80.0), w.cast_in(&view, o, d, 80.0)) {
+            // Every other ray passes through windows.
+            let u = if k % 2 == 0 { [0.0, 0.0] } else { [1.0, 0.0] };
+            let mut a_panes = Panes::new(u, 0.8);
+            let mut b_panes = a_panes;
+            match (
+                w.cast_with(o, d, 80.0, &mut a_panes),
+                w.cast_in(&view, o, d, 80.0, &mut b_panes),
+            ) {
                 (Some(a), Some(b)) => {
                     hits += 1;
                     assert!(
