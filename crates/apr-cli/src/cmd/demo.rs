@@ -13,15 +13,18 @@
 //! 2. Distils pairs from its poses with APR's rule (ψ = 3, α = 10 m, neighbourhoods required,
 //!    start at frame 0, next t0 five frames on, distance seed 0: the `data.pairs` of
 //!    `configs/fcgf-synth.toml`) for each distance bin [5, 10], [10, 20], [20, 30], [30, 40],
-//!    [40, 50] m and keeps `--pairs-per-bin` of each, evenly spread (default 5, `--quick` 1).
+//!    [40, 50] m and keeps `--pairs-per-bin` of each (default 5, `--quick` 1): the list is cut
+//!    into that many stretches of the drive and each gives its pair closest to the bin's
+//!    middle distance.
 //! 3. Simulates only the frames those pairs use and writes them in the KITTI layout under
 //!    `OUT/data` (byte-identical to the full sequence's scans), and the list as
 //!    `OUT/pairs.csv`.
 //! 4. Evaluates FPFH, FCGF (`models/fcgf-synth.safetensors`) and FCGF+APR(a)
-//!    (`models/fcgf-apr-a-synth.safetensors`) exactly as `apr eval` does, with a RANSAC budget
-//!    of `--ransac-iterations` (default 100 000 hypotheses, `--quick` 50 000; the reference's
-//!    4 000 000 do not fit the demo's 10 minutes on 2 cores), and writes `OUT/report.md`,
-//!    `OUT/results.csv`, `OUT/report.json`, `OUT/rr_vs_distance.png` and `OUT/bev/`.
+//!    (`models/fcgf-apr-a-synth.safetensors`) exactly as `apr eval` does, with the reference's
+//!    RANSAC budget of 4 000 000 hypotheses (`--quick`: 1 000 000; `--ransac-iterations`
+//!    sets another), and writes `OUT/report.md`, `OUT/results.csv`, `OUT/report.json`,
+//!    `OUT/rr_vs_distance.png` and `OUT/bev/`. Most hypotheses fail the EdgeLength checker
+//!    before any fit, so the budget costs about 1.5 s per pair on 2 cores (release build).
 //! 5. Prints Table 3 (RR per distance bin, normal criterion) and Table 1.
 //!
 //! The models are encoder checkpoints written by `apr train` from `configs/fcgf-synth.toml`
@@ -32,8 +35,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use apr_data::{
-    AprPairConfig, Dataset, Pair, PairList, PoseSource, SequenceOptions, StartFrame, Step,
-    distill_apr,
+    AprPairConfig, Dataset, DistilledPair, Pair, PairList, PoseSource, SequenceOptions, StartFrame,
+    Step, distill_apr,
 };
 use apr_sim::{SimConfig, Simulation, sequence_seed};
 use apr_train::eval::{EvalConfig, EvalMethod, EvalReport, NamedCriterion};
@@ -69,7 +72,7 @@ pub struct Args {
     /// Output folder (created; earlier demo files in it are overwritten).
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
-    /// One pair per distance bin and a smaller RANSAC budget (about a minute).
+    /// One pair per distance bin and a RANSAC budget of 1 000 000 (about a minute).
     #[arg(long)]
     pub quick: bool,
     /// Folder holding the shipped encoder checkpoints.
@@ -81,7 +84,8 @@ pub struct Args {
     /// Pairs per distance bin (default 5; `--quick` 1).
     #[arg(long)]
     pub pairs_per_bin: Option<usize>,
-    /// RANSAC iteration budget [hypotheses] (default 100 000; `--quick` 50 000).
+    /// RANSAC iteration budget [hypotheses] (default: the reference's 4 000 000; `--quick`
+    /// 1 000 000).
     #[arg(long)]
     pub ransac_iterations: Option<usize>,
     /// World seed; with the default 0 and `--sequence 5` the sequence is the training data's
@@ -96,13 +100,25 @@ pub struct Args {
     pub threads: Option<usize>,
 }
 
-/// `count` of `pairs`, evenly spread: the middle of each of `count` equal slices.
-fn spread<T: Clone>(pairs: &[T], count: usize) -> Vec<T> {
-    if pairs.len() <= count {
-        return pairs.to_vec();
-    }
+/// `count` pairs evenly spread over the drive, each representative of its bin: the list (in
+/// t0 order) is cut into `count` equal stretches and each gives the pair whose distance is
+/// closest to the bin's middle (ties: the earlier pair).
+fn pick(pairs: &[DistilledPair], count: usize, bin: [f64; 2]) -> Vec<DistilledPair> {
+    let mid = 0.5 * (bin[0] + bin[1]);
+    let n = pairs.len();
+    let count = count.min(n);
     (0..count)
-        .map(|k| pairs[((2 * k + 1) * pairs.len()) / (2 * count)].clone())
+        .filter_map(|k| {
+            let stretch = &pairs[k * n / count..(k + 1) * n / count];
+            stretch
+                .iter()
+                .min_by(|a, b| {
+                    (a.distance - mid)
+                        .abs()
+                        .total_cmp(&(b.distance - mid).abs())
+                })
+                .copied()
+        })
         .collect()
 }
 
@@ -156,9 +172,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .pairs_per_bin
         .unwrap_or(if args.quick { 1 } else { 5 })
         .max(1);
-    let iterations = args
-        .ransac_iterations
-        .unwrap_or(if args.quick { 50_000 } else { 100_000 });
+    let iterations =
+        args.ransac_iterations
+            .unwrap_or(if args.quick { 1_000_000 } else { 4_000_000 });
 
     // 1–2: plan the drive, distil the pairs from its poses.
     let seq_seed = sequence_seed(args.seed, args.sequence);
@@ -179,7 +195,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for bin in BINS {
         let all = distill_apr(&centres, &pair_rule(bin))?;
         per_bin_found.push(all.len());
-        for d in spread(&all, per_bin) {
+        for d in pick(&all, per_bin, bin) {
             pairs.push(Pair {
                 sequence: list_name.clone(),
                 t0: d.t0 as u64,
@@ -255,7 +271,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     ];
     for bin in BINS {
         comments.push(format!(
-            "rule: {} (at most {per_bin} pairs, evenly spread)",
+            "rule: {} (at most {per_bin} pairs: per stretch of the drive, the closest to the \
+             bin's middle)",
             pair_rule(bin).describe()
         ));
     }
@@ -345,12 +362,27 @@ mod tests {
     use super::*;
 
     #[test]
-    fn spread_takes_slice_middles() {
-        let v: Vec<usize> = (0..10).collect();
-        assert_eq!(spread(&v, 1), vec![5]);
-        assert_eq!(spread(&v, 2), vec![2, 7]);
-        assert_eq!(spread(&v, 5), vec![1, 3, 5, 7, 9]);
-        assert_eq!(spread(&v, 20), v);
+    fn picks_spread_over_the_drive_closest_to_the_bin_middle() {
+        let d = |t0: usize, distance: f64| DistilledPair {
+            t0,
+            t1: t0 + 10,
+            target_distance: distance,
+            distance,
+        };
+        let pairs = [
+            d(0, 6.0),
+            d(5, 7.4),
+            d(10, 9.9),
+            d(15, 7.6),
+            d(20, 5.1),
+            d(25, 8.0),
+        ];
+        let t0s = |v: Vec<DistilledPair>| v.iter().map(|p| p.t0).collect::<Vec<_>>();
+        assert_eq!(t0s(pick(&pairs, 1, [5.0, 10.0])), vec![5]);
+        assert_eq!(t0s(pick(&pairs, 2, [5.0, 10.0])), vec![5, 15]);
+        assert_eq!(t0s(pick(&pairs, 3, [5.0, 10.0])), vec![5, 15, 25]);
+        assert_eq!(pick(&pairs, 9, [5.0, 10.0]).len(), 6);
+        assert!(pick(&[], 2, [5.0, 10.0]).is_empty());
     }
 
     #[test]

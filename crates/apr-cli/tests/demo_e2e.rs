@@ -1,0 +1,170 @@
+//! End to end: `apr demo --quick --random-init` on a fresh folder simulates, distils,
+//! evaluates FPFH, the two shipped encoders and the untrained encoder, and writes tables that
+//! read back consistently with plausible values.
+//!
+//! This test lives in apr-cli (not in a separate workspace package) because only a package's
+//! own integration tests get `CARGO_BIN_EXE_apr`, for which cargo builds the binary from the
+//! current sources first; a path into the target folder from another package could run a stale
+//! binary, or none (`cargo test -p other` does not build apr-cli's binary).
+//!
+//! Without the shipped models (`models/*.safetensors` at the repository root) the demo must
+//! refuse with a message naming the missing file; that is checked, and the rest is skipped
+//! with a note.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use apr_train::eval::{
+    EvalReport, NamedCriterion, PairStatus, parse_markdown_tables, parse_records_csv,
+};
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+#[test]
+fn demo_quick_writes_consistent_plausible_tables() {
+    let models = repo_root().join("models");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let run = Command::new(env!("CARGO_BIN_EXE_apr"))
+        .args(["demo", "--quick", "--random-init", "--threads", "2"])
+        .arg("--out")
+        .arg(&out)
+        .arg("--models")
+        .arg(&models)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    let first_model = models.join("fcgf-synth.safetensors");
+    if !first_model.is_file() {
+        assert!(!run.status.success(), "the demo ran without its models");
+        assert!(
+            stderr.contains("fcgf-synth.safetensors is missing"),
+            "the refusal does not name the missing file: {stderr}"
+        );
+        eprintln!(
+            "NOTE: {} is absent, so only the demo's refusal was checked; the end-to-end \
+             evaluation is skipped",
+            first_model.display()
+        );
+        return;
+    }
+    assert!(
+        run.status.success(),
+        "apr demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    assert!(
+        stdout.contains("Table 3") && stdout.contains("Table 1"),
+        "{stdout}"
+    );
+
+    // The JSON holds one record per pair and method; the CSV says the same.
+    let report =
+        EvalReport::from_json(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let methods: Vec<&str> = report.methods.iter().map(|m| m.method.as_str()).collect();
+    assert_eq!(methods, ["FPFH", "FCGF", "FCGF+APR(a)", "FCGF untrained"]);
+    let pairs = apr_data::PairList::read(&out.join("pairs.csv")).unwrap();
+    assert_eq!(pairs.pairs.len(), 5, "one pair per bin");
+    assert_eq!(report.records.len(), 5 * 4);
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(
+        parse_records_csv(&csv, "results.csv").unwrap(),
+        report.records
+    );
+
+    // Plausible values: recalls are fractions, accepted pairs are within the thresholds,
+    // every pair is counted (no pair of this synthetic data fails to load).
+    for m in &report.methods {
+        assert_eq!(m.num_pairs, 5, "{}", m.method);
+        assert_eq!(m.num_load_failed, 0, "{}", m.method);
+        for c in &m.criteria {
+            assert!((0.0..=1.0).contains(&c.summary.recall));
+            if let Some(r) = c.summary.mean_rre_deg_successful {
+                assert!(r < c.summary.criterion.max_rre_deg, "{}: {r}", m.method);
+            }
+        }
+    }
+    for r in &report.records {
+        if let Some(d) = r.distance_m {
+            assert!((4.0..=50.0).contains(&d), "{r:?}");
+        }
+        if r.status == PairStatus::Registered {
+            assert!(r.num_inliers.unwrap() <= r.num_correspondences.unwrap());
+        }
+    }
+
+    // FPFH registers the nearest bin.
+    let fpfh = report.method("FPFH").unwrap();
+    let near = &fpfh.bins[0];
+    assert_eq!((near.min_m, near.max_m), (5.0, 10.0));
+    assert!(near.num_pairs >= 1);
+    assert_eq!(
+        near.num_successful,
+        near.num_pairs,
+        "FPFH fails on [5, 10] m: {:?}",
+        report
+            .records
+            .iter()
+            .filter(|r| r.method == "FPFH")
+            .collect::<Vec<_>>()
+    );
+
+    // The trained encoders register more pairs than their untrained initialisation.
+    let ok = |name: &str| {
+        report
+            .method(name)
+            .unwrap()
+            .under(NamedCriterion::Normal)
+            .unwrap()
+            .num_successful
+    };
+    let floor = ok("FCGF untrained");
+    for name in ["FCGF", "FCGF+APR(a)"] {
+        assert!(
+            ok(name) > floor,
+            "{name} registers {} pairs, its untrained encoder {floor}\n{stdout}",
+            ok(name)
+        );
+    }
+
+    // report.md's tables say what the JSON says.
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let tables = parse_markdown_tables(&md);
+    let t3 = tables
+        .iter()
+        .find(|t| t.heading.starts_with("Table 3"))
+        .expect("Table 3 in report.md");
+    let t1 = tables
+        .iter()
+        .find(|t| t.heading.starts_with("Table 1"))
+        .expect("Table 1 in report.md");
+    for m in &report.methods {
+        for b in &m.bins {
+            let cell = t3
+                .cell(&m.method, &format!("[{}, {}]", b.min_m, b.max_m))
+                .unwrap();
+            assert!(
+                cell.ends_with(&format!("({}/{})", b.num_successful, b.num_pairs)),
+                "{cell}"
+            );
+        }
+        let rr: f64 = t1
+            .cell(&m.method, "normal RR (%)")
+            .unwrap()
+            .parse()
+            .unwrap();
+        let want = 100.0 * m.under(NamedCriterion::Normal).unwrap().recall;
+        assert!((rr - want).abs() < 0.051, "{rr} vs {want}");
+    }
+
+    // The plots exist and are PNGs.
+    let png = |p: PathBuf| {
+        let bytes = std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert_eq!(&bytes[1..4], b"PNG", "{}", p.display());
+    };
+    png(out.join("rr_vs_distance.png"));
+    png(out.join("bev").join("fpfh-best.png"));
+    png(out.join("bev").join("fpfh-worst.png"));
+}
