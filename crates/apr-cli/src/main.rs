@@ -3,6 +3,19 @@
 //! One module per subcommand under `cmd/`; each exposes an `Args` struct (clap derive) and a
 //! `run(args) -> anyhow::Result<()>`. Errors print as one line (`error: <context>: <cause>`)
 //! and exit with status 1; `RUST_LOG` controls the `tracing` output on stderr.
+//!
+//! # Evaluation
+//! ```text
+//! apr demo                      # no dataset: simulate, distil, evaluate FPFH, FCGF, FCGF+APR(a)
+//! apr demo --quick              # one pair per distance bin (about a minute)
+//! apr eval --run runs/fcgf-synth --dataset data/synth --sequences 05,06 --range 5,50
+//! apr eval --weights FCGF=models/fcgf-synth.safetensors --pairs pairs.csv --dataset data/synth
+//! apr register a.bin b.bin --weights models/fcgf-synth.safetensors --gt gt.txt
+//! ```
+//! `apr eval` writes `results.csv`, `report.md` (the paper's Table 1 and Table 3), `report.json`,
+//! `rr_vs_distance.png` and `bev/` into its run folder (`cmd/eval.rs` lists the options: RANSAC
+//! budget, the 5000-point sampling mode, ICP); `apr demo` writes the same under `runs/demo/`
+//! (`cmd/demo.rs`). Pairs that fail to load or register count as failures.
 
 mod cmd;
 mod font;
