@@ -405,3 +405,50 @@ fn sampling_mode_and_icp_register_too() {
     // probability 1500 / 6556, so the ratio is far below the unsampled one.)
     assert!(rec.truth_inlier_ratio.unwrap() > 0.03, "{rec:?}");
 }
+
+#[test]
+fn an_encoder_runs_through_the_driver_deterministically() {
+    let mut config = crate::ExperimentConfig::default();
+    config.model.encoder.channels = [4, 8, 8, 8];
+    config.model.encoder.tr_channels = [8, 8, 8, 8];
+    config.model.encoder.out_channels = 8;
+    let method = || EvalMethod::encoder("tiny", Encoder::random(&config).unwrap());
+    let run = || {
+        let (mut s, _) = fixture();
+        let mut cfg = quick_config();
+        cfg.ransac.max_iterations = 2_000;
+        evaluate(
+            &[method()],
+            &[pair(0, 1), pair(1, 9)],
+            &mut s,
+            &cfg,
+            &mut (),
+        )
+        .unwrap()
+    };
+    let a = run();
+    let r = &a.records[0];
+    // The descriptors came out row-aligned with the voxels (any error would be a
+    // `features_failed` or a feature-shape registration error), RANSAC ran on every voxel.
+    assert!(
+        matches!(
+            r.status,
+            PairStatus::Registered | PairStatus::RegistrationFailed
+        ),
+        "{r:?}"
+    );
+    assert!(
+        r.message.as_deref().is_none_or(|m| m.contains("hypothes")),
+        "{r:?}"
+    );
+    assert_eq!(r.num_correspondences, r.num_source_voxels);
+    assert!(r.truth_inlier_ratio.is_some());
+    assert_eq!(a.records[1].status, PairStatus::LoadFailed);
+    // Same seed, same weights, same result.
+    let b = run();
+    assert_eq!(a.records[0].estimate, b.records[0].estimate);
+    assert_eq!(
+        a.records[0].truth_inlier_ratio,
+        b.records[0].truth_inlier_ratio
+    );
+}
