@@ -404,8 +404,12 @@ pub fn best_and_worst<'r>(
 }
 
 /// A bird's-eye view of a registered pair: the target in blue, the source under the estimate
-/// in orange, with a caption.
-fn bev_png(source: &mut dyn PairSource, r: &PairRecord, caption: &str) -> anyhow::Result<Vec<u8>> {
+/// in orange, with caption lines (in the larger font where they fit).
+fn bev_png(
+    source: &mut dyn PairSource,
+    r: &PairRecord,
+    caption: &[String],
+) -> anyhow::Result<Vec<u8>> {
     let est = r.estimate_pose().context("the pair has no estimate")?;
     // Far returns are sparse and stretch the image: keep 50 m around each sensor.
     let src = source
@@ -423,16 +427,25 @@ fn bev_png(source: &mut dyn PairSource, r: &PairRecord, caption: &str) -> anyhow
         ..Default::default()
     };
     let img = apr_sim::bev::render(&[(&tgt, Pose::identity()), (&src, est)], &opts)?;
-    let mut cv = crate::plot::Canvas::from_rgb(img.width, img.height, img.rgb);
-    cv.label(8, 8, caption, 2, [240, 240, 240], [12, 12, 16]);
-    cv.label(
-        8,
-        8 + crate::plot::Canvas::text_height(2) + 12,
-        "target (blue), source under the estimate (orange)",
-        2,
-        [240, 240, 240],
-        [12, 12, 16],
-    );
+    use crate::plot::Canvas;
+    let mut cv = Canvas::from_rgb(img.width, img.height, img.rgb);
+    let mut lines = caption.to_vec();
+    lines.push("target blue, source under the estimate orange".to_string());
+    let widest = lines
+        .iter()
+        .map(|l| Canvas::text_width(l, 2))
+        .max()
+        .unwrap_or(0);
+    let scale = if widest + 24 <= img.width as i64 {
+        2
+    } else {
+        1
+    };
+    let mut y = 8;
+    for line in &lines {
+        cv.label(8, y, line, scale, [240, 240, 240], [12, 12, 16]);
+        y += Canvas::text_height(scale) + 6 * scale;
+    }
     cv.encode_png()
 }
 
@@ -473,25 +486,30 @@ pub fn write_outputs(
             continue;
         };
         for (kind, r) in [("best", best), ("worst", worst)] {
-            let caption = format!(
-                "{} {kind}: sequence {} frames {} -> {}, {:.1} m apart, RRE {:.2} deg, RTE {:.2} m, {}",
-                m.method,
-                r.sequence,
-                r.t0,
-                r.t1,
-                r.distance_m.unwrap_or(f64::NAN),
-                r.rre_deg.unwrap_or(f64::NAN),
-                r.rte_m.unwrap_or(f64::NAN),
-                if r.strict {
-                    "strict ok"
-                } else if r.normal {
-                    "normal ok"
-                } else if r.loose {
-                    "loose ok"
-                } else {
-                    "failed"
-                }
-            );
+            let caption = [
+                format!(
+                    "{} {kind}: sequence {} frames {} -> {}, {:.1} m apart",
+                    m.method,
+                    r.sequence,
+                    r.t0,
+                    r.t1,
+                    r.distance_m.unwrap_or(f64::NAN)
+                ),
+                format!(
+                    "RRE {:.2} deg, RTE {:.2} m: {}",
+                    r.rre_deg.unwrap_or(f64::NAN),
+                    r.rte_m.unwrap_or(f64::NAN),
+                    if r.strict {
+                        "strict ok"
+                    } else if r.normal {
+                        "normal ok"
+                    } else if r.loose {
+                        "loose ok"
+                    } else {
+                        "failed"
+                    }
+                ),
+            ];
             let path = bev_dir.join(format!("{}-{kind}.png", slug(&m.method)));
             match bev_png(source, r, &caption) {
                 Ok(png) => {
