@@ -234,3 +234,73 @@ fn convert_nuscenes_reads_the_tables_and_writes_the_layout() {
         text(&o.stderr)
     );
 }
+
+#[test]
+fn eval_exports_pairs_for_the_peers_and_times_each_stage() {
+    let Some(root) = kitti00() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let list = dir.path().join("pairs.csv");
+    std::fs::write(&list, "sequence,t0,t1\n00,0,10\n00,4,12\n").unwrap();
+    let export = dir.path().join("peers");
+    let out = dir.path().join("eval");
+    let run = apr(&[
+        "eval",
+        "--pairs",
+        s(&list),
+        "--dataset",
+        s(&root),
+        "--out",
+        s(&out),
+        "--export-pairs",
+        s(&export),
+        "--threads",
+        "2",
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    assert_eq!(
+        std::fs::read_to_string(export.join("pairs.txt")).unwrap(),
+        "00_000000_000010\n00_000004_000012\n"
+    );
+    // The scans are written back byte for byte; gt.txt is a rigid 4 × 4 of the right length.
+    let velodyne = root.join("sequences/00/velodyne");
+    for (name, t0, t1) in [("00_000000_000010", 0, 10), ("00_000004_000012", 4, 12)] {
+        let folder = export.join(name);
+        for (file, frame) in [("source.bin", t0), ("target.bin", t1)] {
+            let want = std::fs::read(velodyne.join(format!("{frame:06}.bin"))).unwrap();
+            let got = std::fs::read(folder.join(file)).unwrap();
+            assert!(got == want, "{name}/{file} differs from frame {frame}");
+        }
+        let m: Vec<f64> = std::fs::read_to_string(folder.join("gt.txt"))
+            .unwrap()
+            .split_whitespace()
+            .map(|v| v.parse().unwrap())
+            .collect();
+        assert_eq!(m.len(), 16);
+        assert_eq!(&m[12..], &[0.0, 0.0, 0.0, 1.0]);
+        let r = nalgebra::Matrix3::from_fn(|i, j| m[4 * i + j]);
+        assert!((r.transpose() * r - nalgebra::Matrix3::identity()).norm() < 1e-9);
+        let t = (m[3].powi(2) + m[7].powi(2) + m[11].powi(2)).sqrt();
+        assert!((4.0..12.0).contains(&t), "{name}: {t} m");
+    }
+    // The report carries the per-stage times of both pairs.
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let tables = apr_train::eval::parse_markdown_tables(&md);
+    let timing = tables
+        .iter()
+        .find(|t| t.heading.starts_with("Time per pair"))
+        .expect("timing table");
+    for column in ["Descriptors, 2 frames (ms)", "Matching (ms)", "RANSAC (ms)"] {
+        let v: f64 = timing.cell("FPFH", column).unwrap().parse().unwrap();
+        assert!(v >= 0.0, "{column}: {v}");
+    }
+    let report = apr_train::eval::EvalReport::from_json(
+        &std::fs::read_to_string(out.join("report.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        report
+            .records
+            .iter()
+            .all(|r| r.matching_s.is_some() && r.ransac_s.is_some())
+    );
+}

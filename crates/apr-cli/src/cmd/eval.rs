@@ -112,6 +112,11 @@ pub struct Args {
     /// Worker threads (default: rayon's default).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Also write every pair in the layout of `../shared/peers` (`DIR/NAME/{source.bin,
+    /// target.bin, gt.txt}` and `DIR/pairs.txt`), so the peers' scripts (Open3D's FPFH
+    /// pipeline) run on exactly these pairs.
+    #[arg(long, value_name = "DIR")]
+    pub export_pairs: Option<PathBuf>,
 }
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
@@ -574,6 +579,52 @@ pub fn print_tables(report: &EvalReport) {
     }
 }
 
+/// The folder name of `pair` in the peers' layout.
+fn peer_pair_name(pair: &Pair) -> String {
+    format!("{}_{:06}_{:06}", slug(&pair.sequence), pair.t0, pair.t1)
+}
+
+/// Writes `pairs` in the layout of `../shared/peers` under `dir`: per pair a folder with the
+/// source (`t0`) and target (`t1`) scans as KITTI `.bin` and `gt.txt`, the 4 × 4
+/// `target_from_source`; `pairs.txt` lists the folders. Returns the number written; a pair
+/// that fails to load is an error naming it.
+pub fn export_pairs(dataset: &Dataset, pairs: &[Pair], dir: &Path) -> anyhow::Result<usize> {
+    let mut source = DatasetSource::new(dataset);
+    let mut names = String::new();
+    for pair in pairs {
+        let name = peer_pair_name(pair);
+        let folder = dir.join(&name);
+        std::fs::create_dir_all(&folder)
+            .with_context(|| format!("creating {}", folder.display()))?;
+        let what = || format!("pair {} {} -> {}", pair.sequence, pair.t0, pair.t1);
+        let gt = source
+            .ground_truth(pair)
+            .map_err(anyhow::Error::msg)
+            .with_context(what)?;
+        for (file, frame) in [("source.bin", pair.t0), ("target.bin", pair.t1)] {
+            let cloud = source
+                .frame(&pair.sequence, frame)
+                .map_err(anyhow::Error::msg)
+                .with_context(what)?;
+            let path = folder.join(file);
+            apr_cloud::io::write(&path, &cloud)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        let m = gt.to_homogeneous();
+        let mut text = String::new();
+        for r in 0..4 {
+            let row: Vec<String> = (0..4).map(|c| format!("{:.17e}", m[(r, c)])).collect();
+            text.push_str(&row.join(" "));
+            text.push('\n');
+        }
+        write(&folder.join("gt.txt"), text.as_bytes())?;
+        names.push_str(&name);
+        names.push('\n');
+    }
+    write(&dir.join("pairs.txt"), names.as_bytes())?;
+    Ok(pairs.len())
+}
+
 /// Runs `apr eval`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     set_threads(args.threads)?;
@@ -685,6 +736,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     list.write(&out.join("pairs.csv"))
         .with_context(|| format!("writing {}", out.join("pairs.csv").display()))?;
 
+    if let Some(dir) = &args.export_pairs {
+        let n = export_pairs(&dataset, &list.pairs, dir)?;
+        eprintln!(
+            "wrote {n} pairs in the peers' layout under {}",
+            dir.display()
+        );
+    }
+
     let mut cfg = EvalConfig::default();
     cfg.ransac.max_iterations = args.ransac_iterations;
     cfg.ransac.seed = args.seed;
@@ -761,5 +820,11 @@ mod tests {
         assert!(parse_range("a,3").unwrap_err().contains("`a`"));
         assert_eq!(slug("FCGF+APR(a)"), "fcgf-apr-a");
         assert_eq!(slug("FCGF untrained"), "fcgf-untrained");
+        let pair = Pair {
+            sequence: "00".to_string(),
+            t0: 3,
+            t1: 25,
+        };
+        assert_eq!(peer_pair_name(&pair), "00_000003_000025");
     }
 }

@@ -291,6 +291,12 @@ pub struct PairRegistration {
     pub truth_inlier_ratio: Option<f64>,
     /// Wall time of matching, RANSAC and ICP [s].
     pub seconds: f64,
+    /// Of that, the feature-space nearest neighbours (correspondences) [s].
+    pub matching_seconds: f64,
+    /// Of that, RANSAC [s].
+    pub ransac_seconds: f64,
+    /// Of that, ICP [s] (`None` without ICP).
+    pub icp_seconds: Option<f64>,
 }
 
 /// Why a pair has no estimate, or that it has one.
@@ -380,6 +386,13 @@ pub struct PairRecord {
     pub features_s: f64,
     /// Wall time of matching, RANSAC and ICP [s].
     pub registration_s: f64,
+    /// Of that, nearest neighbours in feature space (correspondences) [s]; `None` when
+    /// matching was not reached or failed.
+    pub matching_s: Option<f64>,
+    /// Of that, RANSAC [s]; `None` when RANSAC was not reached or failed.
+    pub ransac_s: Option<f64>,
+    /// Of that, ICP [s]; `None` without ICP.
+    pub icp_s: Option<f64>,
     /// The estimate `target_from_source`, row-major 3 × 4.
     pub estimate: Option<[[f64; 4]; 3]>,
 }
@@ -435,6 +448,9 @@ impl PairRecord {
             frames_described: 0,
             features_s: 0.0,
             registration_s: 0.0,
+            matching_s: None,
+            ransac_s: None,
+            icp_s: None,
             estimate: None,
         }
     }
@@ -525,15 +541,21 @@ pub fn register_described(
         let mut ransac_cfg = *ransac;
         ransac_cfg.seed = pair_key(ransac.seed, pair, 2);
         ransac_cfg.validate()?;
+        let t_match = Instant::now();
         let corr = apr_register::feature_correspondences(sv, tv, &ransac_cfg)?;
+        let matching_seconds = t_match.elapsed().as_secs_f64();
         num_corr = Some(corr.len());
         truth_ratio = truth.map(|tr| {
             truth_inlier_ratio(&sp, &tp, &corr, tr, ransac_cfg.max_correspondence_distance)
         });
+        let t_ransac = Instant::now();
         let ransac = apr_register::ransac_from_correspondences(&sp, &tp, &corr, &ransac_cfg)?;
+        let ransac_seconds = t_ransac.elapsed().as_secs_f64();
         let mut estimate = ransac.target_from_source;
         let mut icp_reg = None;
+        let mut icp_seconds = None;
         if let Some(icp_cfg) = &cfg.icp {
+            let t_icp = Instant::now();
             let src = PointCloud::new(source.points.clone());
             let mut tgt = PointCloud::new(target.points.clone());
             if icp_cfg.method == IcpMethod::PointToPlane {
@@ -546,6 +568,7 @@ pub fn register_described(
             let r = apr_register::icp(&src, &tgt, &estimate, icp_cfg)?;
             estimate = r.target_from_source;
             icp_reg = Some(r);
+            icp_seconds = Some(t_icp.elapsed().as_secs_f64());
         }
         Ok(PairRegistration {
             estimate,
@@ -554,6 +577,9 @@ pub fn register_described(
             num_matched_points: [sp.len(), tp.len()],
             truth_inlier_ratio: None,
             seconds: 0.0,
+            matching_seconds,
+            ransac_seconds,
+            icp_seconds,
         })
     };
     let result = run();
@@ -752,6 +778,9 @@ pub fn evaluate(
                                     r.ransac_iterations = Some(reg.ransac.num_iterations);
                                     r.truth_inlier_ratio = reg.truth_inlier_ratio;
                                     r.registration_s = reg.seconds;
+                                    r.matching_s = Some(reg.matching_seconds);
+                                    r.ransac_s = Some(reg.ransac_seconds);
+                                    r.icp_s = reg.icp_seconds;
                                     r.estimate = Some(apr_cloud::pose_to_rows(&reg.estimate));
                                 }
                             }

@@ -122,6 +122,14 @@ pub struct MethodSummary {
     /// Mean fraction of correct putative correspondences (within RANSAC's threshold under the
     /// ground truth), over the pairs that reached matching.
     pub mean_truth_inlier_ratio: Option<f64>,
+    /// Median wall time of one frame's descriptors, over the frames computed [s].
+    pub median_features_s: Option<f64>,
+    /// Median wall time of feature matching per pair, over the pairs that registered [s].
+    pub median_matching_s: Option<f64>,
+    /// Median wall time of RANSAC per pair, over the pairs that registered [s].
+    pub median_ransac_s: Option<f64>,
+    /// Median wall time of ICP per pair, over the pairs that ran it [s].
+    pub median_icp_s: Option<f64>,
 }
 
 impl MethodSummary {
@@ -144,6 +152,20 @@ pub struct EvalReport {
     pub methods: Vec<MethodSummary>,
     /// Every (pair, method) record, pair-major.
     pub records: Vec<PairRecord>,
+}
+
+/// The median of `v` (the mean of the two middle values for an even count), `None` when empty.
+pub fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
 }
 
 fn bin_of(bins: &[[f64; 2]], d: Option<f64>) -> Option<usize> {
@@ -226,6 +248,15 @@ pub fn summarize(records: Vec<PairRecord>, methods: &[String], cfg: &EvalConfig)
                 mean_truth_inlier_ratio: mean(
                     mine.iter().filter_map(|r| r.truth_inlier_ratio).collect(),
                 ),
+                median_features_s: median(
+                    mine.iter()
+                        .filter(|r| r.frames_described > 0)
+                        .map(|r| r.features_s / r.frames_described as f64)
+                        .collect(),
+                ),
+                median_matching_s: median(mine.iter().filter_map(|r| r.matching_s).collect()),
+                median_ransac_s: median(mine.iter().filter_map(|r| r.ransac_s).collect()),
+                median_icp_s: median(mine.iter().filter_map(|r| r.icp_s).collect()),
             }
         })
         .collect();
@@ -343,8 +374,36 @@ impl EvalReport {
         s
     }
 
+    /// Median time per pair of each stage in Markdown: descriptors (two frames: twice the
+    /// per-frame median), matching, RANSAC, ICP and their sum, in milliseconds.
+    pub fn timing_markdown(&self) -> String {
+        let mut s = String::from(
+            "| Method | Descriptors, 2 frames (ms) | Matching (ms) | RANSAC (ms) | ICP (ms) | \
+             Total (ms) |\n|---|---:|---:|---:|---:|---:|\n",
+        );
+        for m in &self.methods {
+            let features = m.median_features_s.map(|f| 2.0 * f);
+            let parts = [features, m.median_matching_s, m.median_ransac_s];
+            let total = parts
+                .iter()
+                .try_fold(0.0, |acc, p| p.map(|v| acc + v))
+                .map(|t| t + m.median_icp_s.unwrap_or(0.0));
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} |",
+                m.method,
+                fmt_opt(features, 1e3, 0),
+                fmt_opt(m.median_matching_s, 1e3, 0),
+                fmt_opt(m.median_ransac_s, 1e3, 0),
+                fmt_opt(m.median_icp_s, 1e3, 0),
+                fmt_opt(total, 1e3, 0),
+            );
+        }
+        s
+    }
+
     /// The whole report: `title`, the caller's `preamble` lines (command, data), the settings,
-    /// Table 1, Table 3 and the failure table.
+    /// Table 1, Table 3, the failure table and the per-stage timing table.
     pub fn to_markdown(&self, title: &str, preamble: &[String]) -> String {
         let mut s = format!("# {title}\n\n");
         for line in preamble {
@@ -399,6 +458,14 @@ impl EvalReport {
             self.table3_markdown()
         );
         let _ = write!(s, "## Failures and timing\n\n{}", self.failures_markdown());
+        let _ = write!(
+            s,
+            "\n## Time per pair and stage (medians)\n\nDescriptors: voxelization and the \
+             method's features of both key frames (twice the per-frame median); matching: \
+             nearest neighbours in feature space; RANSAC; ICP when enabled. Wall time on the \
+             evaluation's threads.\n\n{}",
+            self.timing_markdown()
+        );
         s
     }
 
@@ -415,7 +482,7 @@ impl EvalReport {
 }
 
 /// The columns of the per-pair CSV, in order.
-pub const CSV_COLUMNS: [&str; 23] = [
+pub const CSV_COLUMNS: [&str; 26] = [
     "method",
     "sequence",
     "t0",
@@ -436,6 +503,9 @@ pub const CSV_COLUMNS: [&str; 23] = [
     "frames_described",
     "features_s",
     "registration_s",
+    "matching_s",
+    "ransac_s",
+    "icp_s",
     "estimate",
     "message",
     "pair_index",
@@ -495,6 +565,9 @@ pub fn records_csv(records: &[PairRecord]) -> String {
             r.frames_described.to_string(),
             r.features_s.to_string(),
             r.registration_s.to_string(),
+            opt(&r.matching_s),
+            opt(&r.ransac_s),
+            opt(&r.icp_s),
             estimate,
             csv_field(r.message.as_deref().unwrap_or("")),
             index.to_string(),
@@ -632,10 +705,10 @@ pub fn parse_records_csv(text: &str, origin: &str) -> Result<Vec<PairRecord>> {
         };
         let status = PairStatus::from_name(&f[5])
             .ok_or_else(|| bad(line, format!("column `status`: unknown `{}`", f[5])))?;
-        let estimate = if f[20].is_empty() {
+        let estimate = if f[23].is_empty() {
             None
         } else {
-            let v: Vec<f64> = f[20]
+            let v: Vec<f64> = f[23]
                 .split(' ')
                 .map(|x| num(("estimate", x), line, &bad))
                 .collect::<Result<_>>()?;
@@ -670,10 +743,13 @@ pub fn parse_records_csv(text: &str, origin: &str) -> Result<Vec<PairRecord>> {
             frames_described: num(col(17), line, &bad)?,
             features_s: num(col(18), line, &bad)?,
             registration_s: num(col(19), line, &bad)?,
+            matching_s: opt_num(col(20), line, &bad)?,
+            ransac_s: opt_num(col(21), line, &bad)?,
+            icp_s: opt_num(col(22), line, &bad)?,
             estimate,
-            message: (!f[21].is_empty()).then(|| f[21].clone()),
+            message: (!f[24].is_empty()).then(|| f[24].clone()),
         });
-        let _: usize = num(col(22), line, &bad)?;
+        let _: usize = num(col(25), line, &bad)?;
     }
     Ok(out)
 }

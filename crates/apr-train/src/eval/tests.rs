@@ -243,6 +243,36 @@ fn failed_pairs_count_in_every_denominator() {
         assert_eq!(*n, 1, "{key:?} loaded {n} times");
     }
     assert!(m.mean_features_s.unwrap() > 0.0);
+    // Stage times: registered pairs have matching and RANSAC times within their registration
+    // time; failures before matching have none; no ICP was configured.
+    for r in &report.records {
+        match r.status {
+            PairStatus::Registered => {
+                let (mt, rt) = (r.matching_s.unwrap(), r.ransac_s.unwrap());
+                assert!(mt > 0.0 && rt > 0.0, "{r:?}");
+                assert!(mt + rt <= r.registration_s + 1e-9, "{r:?}");
+            }
+            _ => assert_eq!((r.matching_s, r.ransac_s), (None, None), "{r:?}"),
+        }
+        assert_eq!(r.icp_s, None);
+    }
+    let registered = |f: fn(&PairRecord) -> Option<f64>| -> Vec<f64> {
+        report.records.iter().filter_map(f).collect()
+    };
+    assert_eq!(
+        m.median_ransac_s,
+        crate::eval::report::median(registered(|r| r.ransac_s))
+    );
+    assert_eq!(registered(|r| r.matching_s).len(), 3);
+    assert_eq!(m.median_icp_s, None);
+}
+
+#[test]
+fn medians_of_odd_even_and_empty_lists() {
+    use crate::eval::report::median;
+    assert_eq!(median(vec![]), None);
+    assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
+    assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), Some(2.5));
 }
 
 #[test]
@@ -260,7 +290,22 @@ fn reports_parse_back_to_the_same_numbers() {
     // Markdown: Table 3's cells and Table 1's RR read back as the summary says.
     let md = report.to_markdown("t", &["command: test".to_string()]);
     let tables = parse_markdown_tables(&md);
-    assert_eq!(tables.len(), 3, "{md}");
+    assert_eq!(tables.len(), 4, "{md}");
+    let timing = tables
+        .iter()
+        .find(|t| t.heading.starts_with("Time per pair"))
+        .unwrap();
+    let m = report.method("FPFH").unwrap();
+    let ms = |v: f64| format!("{:.0}", v * 1e3);
+    assert_eq!(
+        timing.cell("FPFH", "RANSAC (ms)"),
+        Some(ms(m.median_ransac_s.unwrap()).as_str())
+    );
+    assert_eq!(
+        timing.cell("FPFH", "Descriptors, 2 frames (ms)"),
+        Some(ms(2.0 * m.median_features_s.unwrap()).as_str())
+    );
+    assert_eq!(timing.cell("FPFH", "ICP (ms)"), Some("–"));
     let t3 = tables
         .iter()
         .find(|t| t.heading.starts_with("Table 3"))
