@@ -1,23 +1,33 @@
-//! Exact nearest-neighbour search in 3-D: the one k-d tree every crate uses.
+//! Exact nearest-neighbour search in 3-D: the one spatial index every crate uses.
 //!
-//! A purpose-built tree rather than a wrapper: on LiDAR data (120k reference points, 100k
-//! queries from a second scan) kiddo 6.3's `nearest_one` measured 2–3× slower than this tree and
-//! 1.4× slower than small_gicp in the same run (docs/PERFORMANCE.md), and 1-NN of whole scans
-//! is the inner loop of ICP, overlap ratios, Chamfer targets and positive-pair mining. The tree
-//! is the classic one, tuned for 3-D scans:
+//! A purpose-built index rather than a wrapper: on LiDAR data (120k reference points, 100k
+//! queries from a second scan) kiddo 6.3's `nearest_one` measured 2–3× slower than the
+//! project's first k-d tree (docs/PERFORMANCE.md), and 1-NN of whole scans is the inner loop of
+//! ICP, overlap ratios, Chamfer targets and positive-pair mining. [`KdTree`] keeps its name, but
+//! since the 1-NN speed work it is a bounding-volume hierarchy over Morton-ordered leaves, which
+//! builds in a few linear passes instead of a median recursion:
 //!
-//! * points are copied into leaf order (leaves of at most [`LEAF_SIZE`] points, contiguous in
-//!   memory); every split is at the median of the cell's widest axis;
-//! * the descent keeps the exact squared distance from the query to each pending cell
-//!   (per-axis offsets, as nanoflann does), so far cells are pruned as early as possible;
-//! * batched queries are processed in Morton (Z-order) order and each query starts from the
-//!   previous query's answer as its distance bound, which on scan data prunes most of the tree
-//!   before the first leaf is read. Results are returned in query order.
+//! * the points are sorted by the Morton (Z-order) code of a cubic grid over their bounding box
+//!   (an LSD radix sort, stable, so equal codes keep their input order) and cut into leaves of
+//!   [`LEAF_SIZE`] consecutive points, stored structure-of-arrays so a leaf's distances are one
+//!   auto-vectorised loop;
+//! * the leaves are the bottom of an implicit complete binary tree (heap order, node `i` has
+//!   children `2i` and `2i + 1`); every node stores the tight bounding box of its points, and a
+//!   descent prunes a node when the squared distance from the query to its box exceeds the
+//!   current bound. The box distance is computed with the same operations, in the same order,
+//!   as a point's distance, so by monotonicity of IEEE rounding it never exceeds the `f32`
+//!   distance of any point inside: pruning is exact, not approximately so;
+//! * batched 1-NN queries are processed in the same Morton order, and each query starts from the
+//!   previous query's answer as its candidate (its distance is a valid upper bound), which on
+//!   scan data prunes most of the tree before the first leaf is read. Results are returned in
+//!   query order.
 //!
 //! Distances are *squared* wherever they are returned (`distance_sq`, [m²]); radius arguments
-//! are plain metres. All queries are exact. Ties (two points at exactly the same distance)
-//! resolve deterministically for a given tree and query, not necessarily to the lower index.
-//! Batched queries run in parallel (rayon) and give the same result as the single queries.
+//! are plain metres. All queries are exact. **Ties** (points at exactly the same `f32` squared
+//! distance, computed as `dx² + dy² + dz²` in that order, like [`crate::dist_sq`]) resolve to
+//! the lower original index: `nearest` returns the first index of the minimum, as a brute-force
+//! scan would, and `knn`, `within` and `hybrid` order their results by (distance, index).
+//! Batched queries run in parallel (rayon) and give the same results as the single queries.
 
 use rayon::prelude::*;
 
@@ -32,49 +42,85 @@ pub struct Neighbor {
     pub distance_sq: f32,
 }
 
-/// Largest number of points in a leaf.
-pub const LEAF_SIZE: usize = 10;
+/// Number of points in a leaf (the last real leaf may hold fewer).
+pub const LEAF_SIZE: usize = 8;
+const L: usize = LEAF_SIZE;
 
-/// Queries per parallel task in the batched calls (each task warm-starts within itself).
-const BATCH_CHUNK: usize = 512;
+/// Queries per parallel task in the batched 1-NN (each task warm-starts within itself).
+const BATCH_CHUNK: usize = 1024;
 
-#[derive(Debug, Clone, Copy)]
-struct Node {
-    /// Split axis 0..3, or [`LEAF`] for a leaf.
-    axis: u8,
-    split: f32,
-    /// Inner node: child indices. Leaf: the slot range `a..b` in `points`.
-    a: u32,
-    b: u32,
-}
+/// One leaf's coordinates, axis-major: `leaf[axis][k]`. Padding lanes hold `+inf`.
+type Leaf = [[f32; L]; 3];
 
-const LEAF: u8 = 3;
+/// A node's bounding box: `[min x, min y, min z, max x, max y, max z]`; an empty node holds
+/// `[+inf; 3]` and `[-inf; 3]`, whose distance to any finite query is `+inf`.
+type Bounds = [f32; 6];
 
-/// A static k-d tree over 3-D points (`f32`).
+const EMPTY: Bounds = [
+    f32::INFINITY,
+    f32::INFINITY,
+    f32::INFINITY,
+    f32::NEG_INFINITY,
+    f32::NEG_INFINITY,
+    f32::NEG_INFINITY,
+];
+
+/// The tree has at most 33 levels (`u32::MAX` points in leaves of 8), and a descent holds at
+/// most one pending sibling per level.
+const STACK: usize = 64;
+
+/// A static spatial index over 3-D points (`f32`); see the module documentation.
 #[derive(Debug, Clone)]
 pub struct KdTree {
-    /// Points in leaf order.
-    points: Vec<[f32; 3]>,
-    /// Original index of each slot of `points`.
+    /// Coordinates in leaf order, `len().div_ceil(LEAF_SIZE)` leaves.
+    leaves: Vec<Leaf>,
+    /// Original index of each slot; padding slots hold `u32::MAX`.
     index: Vec<u32>,
-    nodes: Vec<Node>,
+    /// Node boxes in heap order; `boxes[0]` is unused, leaves start at `first_leaf`.
+    boxes: Vec<Bounds>,
+    /// Number of heap slots above the leaves (a power of two).
+    first_leaf: usize,
+    len: usize,
+    /// Grid the Morton codes are computed on (shared by the points and batched queries).
+    frame: MortonFrame,
 }
 
-#[inline]
+#[inline(always)]
 fn d2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
     let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
     d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
 }
 
-/// One pending cell of a descent: node, squared distance bound, per-axis offsets.
-type Pending = (u32, f32, [f32; 3]);
+/// Squared distance from `q` to a box; never above the [`d2`] of a point inside (see the module
+/// documentation), `+inf` for an empty box.
+#[inline(always)]
+fn box_d2(b: &Bounds, q: &[f32; 3]) -> f32 {
+    let o = [
+        (b[0] - q[0]).max(q[0] - b[3]).max(0.0),
+        (b[1] - q[1]).max(q[1] - b[4]).max(0.0),
+        (b[2] - q[2]).max(q[2] - b[5]).max(0.0),
+    ];
+    o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
+}
 
-/// Median splits give a depth of at most 32 for `u32`-indexable inputs, and a descent holds at
-/// most one pending entry per level plus one, so 64 entries never overflow.
-const STACK: usize = 64;
+/// The best 1-NN candidate so far.
+#[derive(Clone, Copy)]
+struct Best {
+    d: f32,
+    index: u32,
+    slot: usize,
+}
+
+impl Best {
+    /// Whether `(d, index)` beats the candidate: smaller distance, or equal and lower index.
+    #[inline(always)]
+    fn beaten_by(&self, d: f32, index: u32) -> bool {
+        d < self.d || (d == self.d && index < self.index)
+    }
+}
 
 impl KdTree {
-    /// Builds the tree. An empty slice gives a tree that finds nothing.
+    /// Builds the index. An empty slice gives a tree that finds nothing.
     ///
     /// Fails on NaN or infinite coordinates ([`Error::NonFinitePoint`]) and on more than
     /// `u32::MAX` points.
@@ -87,44 +133,95 @@ impl KdTree {
                 "more than u32::MAX points cannot be indexed",
             ));
         }
-        let mut index: Vec<u32> = (0..points.len() as u32).collect();
-        let mut nodes = Vec::with_capacity(4 * points.len() / LEAF_SIZE + 2);
-        if let Some(b) = crate::Aabb::from_points(points) {
-            build(points, &mut index, 0, b.min, b.max, &mut nodes);
+        let n = points.len();
+        let Some(bb) = crate::Aabb::from_points(points) else {
+            return Ok(KdTree {
+                leaves: Vec::new(),
+                index: Vec::new(),
+                boxes: vec![EMPTY; 2],
+                first_leaf: 1,
+                len: 0,
+                frame: MortonFrame {
+                    origin: [0.0; 3],
+                    extent: 0.0,
+                },
+            });
+        };
+        let frame = MortonFrame::new(&bb);
+        let (keys, idx_bits) = frame.sorted_keys(points);
+        let idx_mask = (1u64 << idx_bits) - 1;
+        let m = n.div_ceil(L);
+        let first_leaf = m.next_power_of_two();
+        let mut leaves = vec![[[f32::INFINITY; L]; 3]; m];
+        let mut index = vec![u32::MAX; m * L];
+        let mut boxes = vec![EMPTY; 2 * first_leaf];
+        leaves
+            .par_iter_mut()
+            .zip(index.par_chunks_mut(L))
+            .zip(keys.par_chunks(L))
+            .zip(boxes[first_leaf..first_leaf + m].par_iter_mut())
+            .with_min_len(256)
+            .for_each(|(((leaf, ids), ks), bx)| {
+                for (k, &key) in ks.iter().enumerate() {
+                    let i = (key & idx_mask) as u32;
+                    let p = points[i as usize];
+                    ids[k] = i;
+                    for a in 0..3 {
+                        leaf[a][k] = p[a];
+                        bx[a] = bx[a].min(p[a]);
+                        bx[a + 3] = bx[a + 3].max(p[a]);
+                    }
+                }
+            });
+        for i in (1..first_leaf).rev() {
+            let (l, r) = (&boxes[2 * i], &boxes[2 * i + 1]);
+            let mut u = *l;
+            for a in 0..3 {
+                u[a] = l[a].min(r[a]);
+                u[a + 3] = l[a + 3].max(r[a + 3]);
+            }
+            boxes[i] = u;
         }
-        let leaf_points = index.iter().map(|&i| points[i as usize]).collect();
         Ok(KdTree {
-            points: leaf_points,
+            leaves,
             index,
-            nodes,
+            boxes,
+            first_leaf,
+            len: n,
+            frame,
         })
     }
 
     /// Number of indexed points.
     pub fn len(&self) -> usize {
-        self.points.len()
+        self.len
     }
 
     /// Whether the tree indexes no points.
     pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
+        self.len == 0
     }
 
-    /// The nearest point to `query`, or `None` for an empty tree.
+    /// The nearest point to `query` (the lowest index among equidistant ones), or `None` for an
+    /// empty tree.
     pub fn nearest(&self, query: &[f32; 3]) -> Option<Neighbor> {
         if self.is_empty() {
             return None;
         }
-        let (slot, distance_sq) = self.nearest_from(query, f32::INFINITY, 0);
-        Some(self.neighbor(slot, distance_sq))
+        let best = self.nearest_from(query, self.candidate(0, query));
+        Some(Neighbor {
+            index: best.index,
+            distance_sq: best.d,
+        })
     }
 
-    /// The `k` nearest points, closest first (fewer when the tree is smaller than `k`).
+    /// The `k` nearest points, closest first, ties by index (fewer when the tree is smaller
+    /// than `k`).
     pub fn knn(&self, query: &[f32; 3], k: usize) -> Vec<Neighbor> {
         self.knn_bounded(query, k, f32::INFINITY)
     }
 
-    /// Every point within `radius` [m] (inclusive), closest first.
+    /// Every point within `radius` [m] (inclusive), closest first, ties by index.
     pub fn within(&self, query: &[f32; 3], radius: f32) -> Vec<Neighbor> {
         let mut v = self.within_unsorted(query, radius);
         v.sort_unstable_by(|a, b| {
@@ -142,14 +239,16 @@ impl KdTree {
         if self.is_empty() || r2.is_nan() || radius < 0.0 {
             return out;
         }
-        let limit = r2.next_up();
         self.descend(
             query,
             &mut out,
-            |_| limit,
-            |out, slot, d| {
+            |_| r2,
+            |out, index, d| {
                 if d <= r2 {
-                    out.push(self.neighbor(slot, d));
+                    out.push(Neighbor {
+                        index,
+                        distance_sq: d,
+                    });
                 }
             },
         );
@@ -170,35 +269,31 @@ impl KdTree {
         if self.is_empty() {
             return None;
         }
-        let order = morton_order(queries);
-        let mut sorted = vec![(0u32, 0f32); queries.len()];
+        let order = self.frame.order(queries);
+        let blank = Neighbor {
+            index: 0,
+            distance_sq: 0.0,
+        };
+        let mut sorted = vec![blank; queries.len()];
         sorted
             .par_chunks_mut(BATCH_CHUNK)
             .zip(order.par_chunks(BATCH_CHUNK))
             .for_each(|(out, ids)| {
-                let mut prev: Option<u32> = None;
+                let mut slot = 0;
                 for (o, &qi) in out.iter_mut().zip(ids) {
                     let q = &queries[qi as usize];
-                    // The previous answer bounds this one; `next_up` keeps an equidistant point
-                    // eligible, so the result equals the cold-start search's distance.
-                    let (bound, slot) = match prev {
-                        Some(s) => (d2(&self.points[s as usize], q).next_up(), s),
-                        None => (f32::INFINITY, 0),
+                    // The previous answer is a real point: its distance bounds this answer.
+                    let best = self.nearest_from(q, self.candidate(slot, q));
+                    slot = best.slot;
+                    *o = Neighbor {
+                        index: best.index,
+                        distance_sq: best.d,
                     };
-                    let (slot, d) = self.nearest_from(q, bound, slot);
-                    prev = Some(slot);
-                    *o = (slot, d);
                 }
             });
-        let mut result = vec![
-            Neighbor {
-                index: 0,
-                distance_sq: 0.0
-            };
-            queries.len()
-        ];
-        for (&(slot, d), &qi) in sorted.iter().zip(&order) {
-            result[qi as usize] = self.neighbor(slot, d);
+        let mut result = vec![blank; queries.len()];
+        for (n, &qi) in sorted.iter().zip(&order) {
+            result[qi as usize] = *n;
         }
         Some(result)
     }
@@ -235,163 +330,276 @@ impl KdTree {
             .collect()
     }
 
-    #[inline]
-    fn neighbor(&self, slot: u32, distance_sq: f32) -> Neighbor {
-        Neighbor {
-            index: self.index[slot as usize],
-            distance_sq,
+    /// The point in `slot` as a 1-NN candidate for `q`.
+    #[inline(always)]
+    fn candidate(&self, slot: usize, q: &[f32; 3]) -> Best {
+        let leaf = &self.leaves[slot / L];
+        let k = slot % L;
+        Best {
+            d: d2(&[leaf[0][k], leaf[1][k], leaf[2][k]], q),
+            index: self.index[slot],
+            slot,
         }
     }
 
-    /// Nearest slot with distance strictly below `best` (else the given `best_slot`).
+    /// The best of `best` and every point: smallest distance, then lowest index.
     #[inline]
-    fn nearest_from(&self, q: &[f32; 3], best: f32, best_slot: u32) -> (u32, f32) {
-        let mut state = (best_slot, best);
-        self.descend(
-            q,
-            &mut state,
-            |s| s.1,
-            |s, slot, d| {
-                if d < s.1 {
-                    *s = (slot, d);
+    fn nearest_from(&self, q: &[f32; 3], mut best: Best) -> Best {
+        let first_leaf = self.first_leaf;
+        let mut stack = [(0u32, 0f32); STACK];
+        let mut top = 0;
+        let mut node = 1usize;
+        loop {
+            if node >= first_leaf {
+                self.scan_leaf(node - first_leaf, q, &mut best);
+            } else {
+                let (l, r) = (2 * node, 2 * node + 1);
+                let dl = box_d2(&self.boxes[l], q);
+                let dr = box_d2(&self.boxes[r], q);
+                let (near, dn, far, df) = if dl <= dr {
+                    (l, dl, r, dr)
+                } else {
+                    (r, dr, l, dl)
+                };
+                // A box at exactly the bound may hold an equidistant point of lower index.
+                if dn <= best.d {
+                    if df <= best.d {
+                        stack[top] = (far as u32, df);
+                        top += 1;
+                    }
+                    node = near;
+                    continue;
                 }
-            },
-        );
-        state
+            }
+            loop {
+                if top == 0 {
+                    return best;
+                }
+                top -= 1;
+                let (n, d) = stack[top];
+                if d <= best.d {
+                    node = n as usize;
+                    break;
+                }
+            }
+        }
     }
 
-    /// The k best within `bound_sq` (inclusive), closest first.
+    /// Offers every point of leaf `l` to `best`.
+    #[inline(always)]
+    fn scan_leaf(&self, l: usize, q: &[f32; 3], best: &mut Best) {
+        let Some(leaf) = self.leaves.get(l) else {
+            return;
+        };
+        let mut d = [0f32; L];
+        for (k, dk) in d.iter_mut().enumerate() {
+            let dx = leaf[0][k] - q[0];
+            let dy = leaf[1][k] - q[1];
+            let dz = leaf[2][k] - q[2];
+            *dk = dx * dx + dy * dy + dz * dz;
+        }
+        let min = d.iter().fold(f32::INFINITY, |m, &x| m.min(x));
+        if min <= best.d {
+            for (k, &dk) in d.iter().enumerate() {
+                let slot = l * L + k;
+                let index = self.index[slot];
+                if best.beaten_by(dk, index) {
+                    *best = Best {
+                        d: dk,
+                        index,
+                        slot,
+                    };
+                }
+            }
+        }
+    }
+
+    /// The k best within `bound_sq` (inclusive), by (distance, index).
     fn knn_bounded(&self, q: &[f32; 3], k: usize, bound_sq: f32) -> Vec<Neighbor> {
         if k == 0 || self.is_empty() {
             return Vec::new();
         }
-        // Sorted ascending by (distance, slot); the bound is the k-th distance once full.
+        // Sorted ascending by (distance, index); once full, the k-th distance bounds the rest.
         let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
-        let limit = bound_sq.next_up();
         self.descend(
             q,
             &mut best,
             |best| {
                 if best.len() == k {
-                    best[k - 1].0.next_up()
+                    best[k - 1].0
                 } else {
-                    limit
+                    bound_sq
                 }
             },
-            |best, slot, d| {
-                if d < limit && (best.len() < k || d < best[k - 1].0) {
-                    let pos = best.partition_point(|e| e.0 <= d);
-                    best.insert(pos, (d, slot));
+            |best, index, d| {
+                if d <= bound_sq && (best.len() < k || (d, index) < best[k - 1]) {
+                    let pos = best.partition_point(|e| *e < (d, index));
+                    best.insert(pos, (d, index));
                     best.truncate(k);
                 }
             },
         );
         best.into_iter()
-            .map(|(d, slot)| self.neighbor(slot, d))
+            .map(|(distance_sq, index)| Neighbor { index, distance_sq })
             .collect()
     }
 
-    /// Visits every leaf point whose cell is closer than `bound(state)`; the bound may shrink
-    /// as `visit` updates the state.
+    /// Visits every point of every leaf whose box is within `bound(state)` (inclusive) of `q`;
+    /// the bound may shrink as `visit` updates the state.
     fn descend<S, B, V>(&self, q: &[f32; 3], state: &mut S, bound: B, mut visit: V)
     where
         B: Fn(&S) -> f32,
         V: FnMut(&mut S, u32, f32),
     {
-        // A descent holds at most one pending sibling per level plus the current node.
-        let mut stack: [Pending; STACK] = [(0, 0.0, [0.0; 3]); STACK];
+        let first_leaf = self.first_leaf;
+        let mut stack = [(0u32, 0f32); STACK];
+        stack[0] = (1, box_d2(&self.boxes[1], q));
         let mut top = 1;
         while top > 0 {
             top -= 1;
-            let (ni, cell_d2, offs) = stack[top];
-            if cell_d2 >= bound(state) {
+            let (node, lb) = stack[top];
+            if lb > bound(state) {
                 continue;
             }
-            let n = self.nodes[ni as usize];
-            if n.axis == LEAF {
-                for slot in n.a..n.b {
-                    visit(state, slot, d2(&self.points[slot as usize], q));
+            let node = node as usize;
+            if node >= first_leaf {
+                let l = node - first_leaf;
+                let Some(leaf) = self.leaves.get(l) else {
+                    continue;
+                };
+                let count = L.min(self.len - l * L);
+                for k in 0..count {
+                    let d = d2(&[leaf[0][k], leaf[1][k], leaf[2][k]], q);
+                    visit(state, self.index[l * L + k], d);
                 }
                 continue;
             }
-            let ax = n.axis as usize;
-            let diff = q[ax] - n.split;
-            let (near, far) = if diff < 0.0 { (n.a, n.b) } else { (n.b, n.a) };
-            let far_d2 = cell_d2 - offs[ax] * offs[ax] + diff * diff;
-            if far_d2 < bound(state) {
-                let mut o = offs;
-                o[ax] = diff;
-                stack[top] = (far, far_d2, o);
+            let (l, r) = (2 * node, 2 * node + 1);
+            let dl = box_d2(&self.boxes[l], q);
+            let dr = box_d2(&self.boxes[r], q);
+            let ((near, dn), (far, df)) = if dl <= dr {
+                ((l, dl), (r, dr))
+            } else {
+                ((r, dr), (l, dl))
+            };
+            let b = bound(state);
+            if df <= b {
+                stack[top] = (far as u32, df);
                 top += 1;
             }
-            stack[top] = (near, cell_d2, offs);
-            top += 1;
+            if dn <= b {
+                stack[top] = (near as u32, dn);
+                top += 1;
+            }
         }
     }
 }
 
-fn build(
-    points: &[[f32; 3]],
-    idx: &mut [u32],
-    offset: usize,
-    lo: [f32; 3],
-    hi: [f32; 3],
-    nodes: &mut Vec<Node>,
-) -> u32 {
-    let me = nodes.len();
-    nodes.push(Node {
-        axis: LEAF,
-        split: 0.0,
-        a: offset as u32,
-        b: (offset + idx.len()) as u32,
-    });
-    if idx.len() <= LEAF_SIZE {
-        return me as u32;
-    }
-    let axis = (0..3)
-        .max_by(|&x, &y| (hi[x] - lo[x]).total_cmp(&(hi[y] - lo[y])))
-        .expect("three axes");
-    let mid = idx.len() / 2;
-    idx.select_nth_unstable_by(mid, |&x, &y| {
-        points[x as usize][axis].total_cmp(&points[y as usize][axis])
-    });
-    let split = points[idx[mid] as usize][axis];
-    let (left, right) = idx.split_at_mut(mid);
-    let (mut left_hi, mut right_lo) = (hi, lo);
-    left_hi[axis] = split;
-    right_lo[axis] = split;
-    let a = build(points, left, offset, lo, left_hi, nodes);
-    let b = build(points, right, offset + mid, right_lo, hi, nodes);
-    nodes[me] = Node {
-        axis: axis as u8,
-        split,
-        a,
-        b,
-    };
-    me as u32
+/// The cubic grid Morton codes are computed on: the points' bounding box corner and its widest
+/// extent [m].
+#[derive(Debug, Clone, Copy)]
+struct MortonFrame {
+    origin: [f32; 3],
+    extent: f32,
 }
 
-/// Query indices sorted by the Morton code of a 0.25 m grid (ties by index).
-fn morton_order(queries: &[[f32; 3]]) -> Vec<u32> {
-    fn spread(v: u32) -> u64 {
-        let mut x = (v & 0x1f_ffff) as u64;
-        x = (x | x << 32) & 0x001f_0000_0000_ffff;
-        x = (x | x << 16) & 0x001f_0000_ff00_00ff;
-        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
-        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
-        (x | x << 2) & 0x1249_2492_4924_9249
+impl MortonFrame {
+    fn new(b: &crate::Aabb) -> MortonFrame {
+        let e = b.extent();
+        MortonFrame {
+            origin: b.min,
+            extent: e[0].max(e[1]).max(e[2]),
+        }
     }
-    let code = |p: &[f32; 3]| {
-        let c = p.map(|x| ((x * 4.0).clamp(-1_048_575.0, 1_048_575.0) as i32 + (1 << 20)) as u32);
-        spread(c[0]) | spread(c[1]) << 1 | spread(c[2]) << 2
-    };
-    let mut keyed: Vec<(u64, u32)> = queries
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (code(p), i as u32))
-        .collect();
-    keyed.par_sort_unstable();
-    keyed.into_iter().map(|(_, i)| i).collect()
+
+    /// Keys `code << idx_bits | i` sorted by code (stable: equal codes in index order), and
+    /// `idx_bits`. Codes interleave as many bits per axis (at most 21) as fit beside the index;
+    /// points outside the frame (queries) are clamped to its faces.
+    fn sorted_keys(&self, points: &[[f32; 3]]) -> (Vec<u64>, u32) {
+        let idx_bits = (usize::BITS - points.len().saturating_sub(1).leading_zeros()).max(1);
+        let bits = ((64 - idx_bits) / 3).min(21);
+        let cells = ((1u32 << bits) - 1) as f32;
+        let scale = if self.extent > 0.0 {
+            cells / self.extent
+        } else {
+            0.0
+        };
+        let o = self.origin;
+        let mut keys: Vec<u64> = points
+            .par_iter()
+            .with_min_len(4096)
+            .enumerate()
+            .map(|(i, p)| {
+                // NaN (only possible in queries) converts to cell 0.
+                let c = |a: usize| ((p[a] - o[a]) * scale).clamp(0.0, cells) as u32;
+                let code = spread(c(0)) | spread(c(1)) << 1 | spread(c(2)) << 2;
+                code << idx_bits | i as u64
+            })
+            .collect();
+        radix_sort(&mut keys, idx_bits, 3 * bits);
+        (keys, idx_bits)
+    }
+
+    /// Indices of `queries` in Morton order on this frame (ties by index).
+    fn order(&self, queries: &[[f32; 3]]) -> Vec<u32> {
+        let (keys, idx_bits) = self.sorted_keys(queries);
+        let mask = (1u64 << idx_bits) - 1;
+        keys.into_iter().map(|k| (k & mask) as u32).collect()
+    }
+}
+
+/// The low 21 bits of `v`, spread to every third bit.
+fn spread(v: u32) -> u64 {
+    let mut x = (v & 0x1f_ffff) as u64;
+    x = (x | x << 32) & 0x001f_0000_0000_ffff;
+    x = (x | x << 16) & 0x001f_0000_ff00_00ff;
+    x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+    x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+    (x | x << 2) & 0x1249_2492_4924_9249
+}
+
+/// Stable LSD radix sort of `keys` by bits `lo..lo + width` (the bits above must be zero).
+/// Passes whose digit is the same in every key are skipped.
+fn radix_sort(keys: &mut Vec<u64>, lo: u32, width: u32) {
+    let n = keys.len();
+    if n < 2 || width == 0 {
+        return;
+    }
+    if n < 256 {
+        keys.sort_unstable();
+        return;
+    }
+    let passes = width.div_ceil(12);
+    let digit = width.div_ceil(passes);
+    let buckets = 1usize << digit;
+    let mask = (buckets - 1) as u64;
+    let mut hist = vec![0u32; passes as usize * buckets];
+    for &k in keys.iter() {
+        for p in 0..passes {
+            let d = ((k >> (lo + p * digit)) & mask) as usize;
+            hist[p as usize * buckets + d] += 1;
+        }
+    }
+    let mut tmp = vec![0u64; n];
+    for p in 0..passes {
+        let h = &mut hist[p as usize * buckets..(p as usize + 1) * buckets];
+        if h.iter().any(|&c| c as usize == n) {
+            continue;
+        }
+        let mut sum = 0u32;
+        for c in h.iter_mut() {
+            let next = sum + *c;
+            *c = sum;
+            sum = next;
+        }
+        let shift = lo + p * digit;
+        for &k in keys.iter() {
+            let d = ((k >> shift) & mask) as usize;
+            tmp[h[d] as usize] = k;
+            h[d] += 1;
+        }
+        std::mem::swap(keys, &mut tmp);
+    }
 }
 
 #[cfg(test)]
