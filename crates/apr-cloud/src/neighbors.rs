@@ -49,37 +49,36 @@ const L: usize = LEAF_SIZE;
 /// Queries per parallel task in the batched 1-NN (each task warm-starts within itself).
 const BATCH_CHUNK: usize = 1024;
 
-/// One leaf's coordinates, axis-major: `leaf[axis][k]`. Padding lanes hold `+inf`.
-type Leaf = [[f32; L]; 3];
-
-/// A node's bounding box: `[min x, min y, min z, max x, max y, max z]`; an empty node holds
-/// `[+inf; 3]` and `[-inf; 3]`, whose distance to any finite query is `+inf`.
+/// A node's bounding box: `[min x, min y, min z, max x, max y, max z]`.
 type Bounds = [f32; 6];
 
-const EMPTY: Bounds = [
-    f32::INFINITY,
-    f32::INFINITY,
-    f32::INFINITY,
-    f32::NEG_INFINITY,
-    f32::NEG_INFINITY,
-    f32::NEG_INFINITY,
-];
+/// A descent holds at most one pending sibling per level. Splits on Morton bits give at most
+/// 63 levels, splits inside runs of equal codes at most 32 more.
+const STACK: usize = 100;
 
-/// The tree has at most 33 levels (`u32::MAX` points in leaves of 8), and a descent holds at
-/// most one pending sibling per level.
-const STACK: usize = 64;
+type Stack = [(u32, f32); STACK];
+
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    /// Tight box of the node's points.
+    bounds: Bounds,
+    /// Inner node: index of the first child (the second is `child + 1`). Leaf: 0.
+    child: u32,
+    /// The node's slots `start..end` (at most [`LEAF_SIZE`] in a leaf).
+    start: u32,
+    end: u32,
+}
 
 /// A static spatial index over 3-D points (`f32`); see the module documentation.
 #[derive(Debug, Clone)]
 pub struct KdTree {
-    /// Coordinates in leaf order, `len().div_ceil(LEAF_SIZE)` leaves.
-    leaves: Vec<Leaf>,
+    /// Coordinates in slot (Morton) order, one array per axis, padded with [`LEAF_SIZE`] lanes
+    /// of `+inf` so every leaf can be read as a full window.
+    coords: [Vec<f32>; 3],
     /// Original index of each slot; padding slots hold `u32::MAX`.
     index: Vec<u32>,
-    /// Node boxes in heap order; `boxes[0]` is unused, leaves start at `first_leaf`.
-    boxes: Vec<Bounds>,
-    /// Number of heap slots above the leaves (a power of two).
-    first_leaf: usize,
+    /// Nodes in depth-first order, the root first.
+    nodes: Vec<Node>,
     len: usize,
     /// Grid the Morton codes are computed on (shared by the points and batched queries).
     frame: MortonFrame,
@@ -136,10 +135,9 @@ impl KdTree {
         let n = points.len();
         let Some(bb) = crate::Aabb::from_points(points) else {
             return Ok(KdTree {
-                leaves: Vec::new(),
+                coords: [Vec::new(), Vec::new(), Vec::new()],
                 index: Vec::new(),
-                boxes: vec![EMPTY; 2],
-                first_leaf: 1,
+                nodes: Vec::new(),
                 len: 0,
                 frame: MortonFrame {
                     origin: [0.0; 3],
@@ -150,43 +148,38 @@ impl KdTree {
         let frame = MortonFrame::new(&bb);
         let (keys, idx_bits) = frame.sorted_keys(points);
         let idx_mask = (1u64 << idx_bits) - 1;
-        let m = n.div_ceil(L);
-        let first_leaf = m.next_power_of_two();
-        let mut leaves = vec![[[f32::INFINITY; L]; 3]; m];
-        let mut index = vec![u32::MAX; m * L];
-        let mut boxes = vec![EMPTY; 2 * first_leaf];
-        leaves
-            .par_iter_mut()
-            .zip(index.par_chunks_mut(L))
-            .zip(keys.par_chunks(L))
-            .zip(boxes[first_leaf..first_leaf + m].par_iter_mut())
-            .with_min_len(256)
-            .for_each(|(((leaf, ids), ks), bx)| {
-                for (k, &key) in ks.iter().enumerate() {
-                    let i = (key & idx_mask) as u32;
-                    let p = points[i as usize];
-                    ids[k] = i;
-                    for a in 0..3 {
-                        leaf[a][k] = p[a];
-                        bx[a] = bx[a].min(p[a]);
-                        bx[a + 3] = bx[a + 3].max(p[a]);
-                    }
-                }
-            });
-        for i in (1..first_leaf).rev() {
-            let (l, r) = (&boxes[2 * i], &boxes[2 * i + 1]);
-            let mut u = *l;
+        let mut coords = [
+            vec![f32::INFINITY; n + L],
+            vec![f32::INFINITY; n + L],
+            vec![f32::INFINITY; n + L],
+        ];
+        let mut index = vec![u32::MAX; n + L];
+        for (slot, &key) in keys.iter().enumerate() {
+            let i = (key & idx_mask) as u32;
+            let p = points[i as usize];
+            index[slot] = i;
             for a in 0..3 {
-                u[a] = l[a].min(r[a]);
-                u[a + 3] = l[a + 3].max(r[a + 3]);
+                coords[a][slot] = p[a];
             }
-            boxes[i] = u;
         }
+        let mut nodes = Vec::with_capacity(4 * n / L + 2);
+        let mut builder = Builder {
+            codes: &keys,
+            idx_bits,
+            coords: &coords,
+            nodes: &mut nodes,
+        };
+        builder.nodes.push(Node {
+            bounds: [0.0; 6],
+            child: 0,
+            start: 0,
+            end: 0,
+        });
+        builder.fill(0, 0, n);
         Ok(KdTree {
-            leaves,
+            coords,
             index,
-            boxes,
-            first_leaf,
+            nodes,
             len: n,
             frame,
         })
@@ -208,7 +201,8 @@ impl KdTree {
         if self.is_empty() {
             return None;
         }
-        let best = self.nearest_from(query, self.candidate(0, query));
+        let mut stack: Stack = [(0, 0.0); STACK];
+        let best = self.nearest_from(query, self.candidate(0, query), &mut stack);
         Some(Neighbor {
             index: best.index,
             distance_sq: best.d,
@@ -280,10 +274,11 @@ impl KdTree {
             .zip(order.par_chunks(BATCH_CHUNK))
             .for_each(|(out, ids)| {
                 let mut slot = 0;
+                let mut stack: Stack = [(0, 0.0); STACK];
                 for (o, &qi) in out.iter_mut().zip(ids) {
                     let q = &queries[qi as usize];
                     // The previous answer is a real point: its distance bounds this answer.
-                    let best = self.nearest_from(q, self.candidate(slot, q));
+                    let best = self.nearest_from(q, self.candidate(slot, q), &mut stack);
                     slot = best.slot;
                     *o = Neighbor {
                         index: best.index,
@@ -333,33 +328,39 @@ impl KdTree {
     /// The point in `slot` as a 1-NN candidate for `q`.
     #[inline(always)]
     fn candidate(&self, slot: usize, q: &[f32; 3]) -> Best {
-        let leaf = &self.leaves[slot / L];
-        let k = slot % L;
         Best {
-            d: d2(&[leaf[0][k], leaf[1][k], leaf[2][k]], q),
+            d: d2(&self.point(slot), q),
             index: self.index[slot],
             slot,
         }
     }
 
+    #[inline(always)]
+    fn point(&self, slot: usize) -> [f32; 3] {
+        [
+            self.coords[0][slot],
+            self.coords[1][slot],
+            self.coords[2][slot],
+        ]
+    }
+
     /// The best of `best` and every point: smallest distance, then lowest index.
     #[inline]
-    fn nearest_from(&self, q: &[f32; 3], mut best: Best) -> Best {
-        let first_leaf = self.first_leaf;
-        let mut stack = [(0u32, 0f32); STACK];
+    fn nearest_from(&self, q: &[f32; 3], mut best: Best, stack: &mut Stack) -> Best {
         let mut top = 0;
-        let mut node = 1usize;
+        let mut node = &self.nodes[0];
         loop {
-            if node >= first_leaf {
-                self.scan_leaf(node - first_leaf, q, &mut best);
+            if node.child == 0 {
+                self.scan_leaf(node.start as usize, q, &mut best);
             } else {
-                let (l, r) = (2 * node, 2 * node + 1);
-                let dl = box_d2(&self.boxes[l], q);
-                let dr = box_d2(&self.boxes[r], q);
+                let c = node.child as usize;
+                let (l, r) = (&self.nodes[c], &self.nodes[c + 1]);
+                let dl = box_d2(&l.bounds, q);
+                let dr = box_d2(&r.bounds, q);
                 let (near, dn, far, df) = if dl <= dr {
-                    (l, dl, r, dr)
+                    (l, dl, c + 1, dr)
                 } else {
-                    (r, dr, l, dl)
+                    (r, dr, c, dl)
                 };
                 // A box at exactly the bound may hold an equidistant point of lower index.
                 if dn <= best.d {
@@ -378,30 +379,34 @@ impl KdTree {
                 top -= 1;
                 let (n, d) = stack[top];
                 if d <= best.d {
-                    node = n as usize;
+                    node = &self.nodes[n as usize];
                     break;
                 }
             }
         }
     }
 
-    /// Offers every point of leaf `l` to `best`.
+    /// Offers the [`LEAF_SIZE`] slots from `start` to `best` (a leaf and, past its end, real
+    /// points of the next leaves or padding: both are harmless candidates).
     #[inline(always)]
-    fn scan_leaf(&self, l: usize, q: &[f32; 3], best: &mut Best) {
-        let Some(leaf) = self.leaves.get(l) else {
-            return;
+    fn scan_leaf(&self, start: usize, q: &[f32; 3], best: &mut Best) {
+        let window = |a: usize| -> &[f32; L] {
+            self.coords[a][start..start + L]
+                .try_into()
+                .expect("padded to a full window")
         };
+        let (xs, ys, zs) = (window(0), window(1), window(2));
         let mut d = [0f32; L];
         for (k, dk) in d.iter_mut().enumerate() {
-            let dx = leaf[0][k] - q[0];
-            let dy = leaf[1][k] - q[1];
-            let dz = leaf[2][k] - q[2];
+            let dx = xs[k] - q[0];
+            let dy = ys[k] - q[1];
+            let dz = zs[k] - q[2];
             *dk = dx * dx + dy * dy + dz * dz;
         }
         let min = d.iter().fold(f32::INFINITY, |m, &x| m.min(x));
         if min <= best.d {
             for (k, &dk) in d.iter().enumerate() {
-                let slot = l * L + k;
+                let slot = start + k;
                 let index = self.index[slot];
                 if best.beaten_by(dk, index) {
                     *best = Best {
@@ -451,36 +456,32 @@ impl KdTree {
         B: Fn(&S) -> f32,
         V: FnMut(&mut S, u32, f32),
     {
-        let first_leaf = self.first_leaf;
-        let mut stack = [(0u32, 0f32); STACK];
-        stack[0] = (1, box_d2(&self.boxes[1], q));
+        let Some(root) = self.nodes.first() else {
+            return;
+        };
+        let mut stack: Stack = [(0u32, 0f32); STACK];
+        stack[0] = (0, box_d2(&root.bounds, q));
         let mut top = 1;
         while top > 0 {
             top -= 1;
-            let (node, lb) = stack[top];
+            let (ni, lb) = stack[top];
             if lb > bound(state) {
                 continue;
             }
-            let node = node as usize;
-            if node >= first_leaf {
-                let l = node - first_leaf;
-                let Some(leaf) = self.leaves.get(l) else {
-                    continue;
-                };
-                let count = L.min(self.len - l * L);
-                for k in 0..count {
-                    let d = d2(&[leaf[0][k], leaf[1][k], leaf[2][k]], q);
-                    visit(state, self.index[l * L + k], d);
+            let node = &self.nodes[ni as usize];
+            if node.child == 0 {
+                for slot in node.start as usize..node.end as usize {
+                    visit(state, self.index[slot], d2(&self.point(slot), q));
                 }
                 continue;
             }
-            let (l, r) = (2 * node, 2 * node + 1);
-            let dl = box_d2(&self.boxes[l], q);
-            let dr = box_d2(&self.boxes[r], q);
+            let c = node.child as usize;
+            let dl = box_d2(&self.nodes[c].bounds, q);
+            let dr = box_d2(&self.nodes[c + 1].bounds, q);
             let ((near, dn), (far, df)) = if dl <= dr {
-                ((l, dl), (r, dr))
+                ((c, dl), (c + 1, dr))
             } else {
-                ((r, dr), (l, dl))
+                ((c + 1, dr), (c, dl))
             };
             let b = bound(state);
             if df <= b {
@@ -492,6 +493,65 @@ impl KdTree {
                 top += 1;
             }
         }
+    }
+}
+
+/// Builds the nodes over Morton-sorted slots: a node splits where the highest Morton bit that
+/// differs inside it flips (a midpoint split of its octree cell along one axis, so siblings
+/// never overlap), or at the middle of a run of equal codes.
+struct Builder<'a> {
+    codes: &'a [u64],
+    idx_bits: u32,
+    coords: &'a [Vec<f32>; 3],
+    nodes: &'a mut Vec<Node>,
+}
+
+impl Builder<'_> {
+    /// Fills node `me` (already pushed) over slots `a..b` (non-empty); children are pushed
+    /// side by side, so the second child is always `child + 1`.
+    fn fill(&mut self, me: usize, a: usize, b: usize) {
+        self.nodes[me].start = a as u32;
+        self.nodes[me].end = b as u32;
+        if b - a <= L {
+            let mut bx = [
+                f32::INFINITY,
+                f32::INFINITY,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                f32::NEG_INFINITY,
+                f32::NEG_INFINITY,
+            ];
+            for slot in a..b {
+                for ax in 0..3 {
+                    let v = self.coords[ax][slot];
+                    bx[ax] = bx[ax].min(v);
+                    bx[ax + 3] = bx[ax + 3].max(v);
+                }
+            }
+            self.nodes[me].bounds = bx;
+            return;
+        }
+        let shift = self.idx_bits;
+        let (first, last) = (self.codes[a] >> shift, self.codes[b - 1] >> shift);
+        let mid = if first == last {
+            (a + b) / 2
+        } else {
+            let bit = 63 - (first ^ last).leading_zeros();
+            a + self.codes[a..b].partition_point(|&k| (k >> shift) >> bit & 1 == 0)
+        };
+        let c = self.nodes.len();
+        self.nodes.push(self.nodes[me]);
+        self.nodes.push(self.nodes[me]);
+        self.fill(c, a, mid);
+        self.fill(c + 1, mid, b);
+        let (l, r) = (self.nodes[c].bounds, self.nodes[c + 1].bounds);
+        let mut u = l;
+        for ax in 0..3 {
+            u[ax] = l[ax].min(r[ax]);
+            u[ax + 3] = l[ax + 3].max(r[ax + 3]);
+        }
+        self.nodes[me].bounds = u;
+        self.nodes[me].child = c as u32;
     }
 }
 
