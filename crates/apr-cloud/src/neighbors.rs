@@ -58,15 +58,25 @@ const STACK: usize = 100;
 
 type Stack = [(u32, f32); STACK];
 
+/// Index of the root in `nodes` (slot 0 is a dummy, so that sibling pairs share a cache line).
+const ROOT: usize = 1;
+
 #[derive(Debug, Clone, Copy)]
+#[repr(C, align(32))]
 struct Node {
     /// Tight box of the node's points.
     bounds: Bounds,
-    /// Inner node: index of the first child (the second is `child + 1`). Leaf: 0.
-    child: u32,
-    /// The node's slots `start..end` (at most [`LEAF_SIZE`] in a leaf).
-    start: u32,
-    end: u32,
+    /// Inner node: index of the first child (the second is `a + 1`). Leaf: first slot.
+    a: u32,
+    /// Inner node: 0. Leaf: one past the last slot (at most [`LEAF_SIZE`] after `a`).
+    b: u32,
+}
+
+impl Node {
+    #[inline(always)]
+    fn is_leaf(&self) -> bool {
+        self.b != 0
+    }
 }
 
 /// A static spatial index over 3-D points (`f32`); see the module documentation.
@@ -77,8 +87,14 @@ pub struct KdTree {
     coords: [Vec<f32>; 3],
     /// Original index of each slot; padding slots hold `u32::MAX`.
     index: Vec<u32>,
-    /// Nodes in depth-first order, the root first.
+    /// Nodes, parents before children, the root at [`ROOT`].
     nodes: Vec<Node>,
+    /// Per node, a box outside of which every point not in the node's subtree lies (on or
+    /// beyond one of its faces): the split planes of its ancestors, taken from the sibling's
+    /// tight box. Lets a batched query start below the root (see `start_node`).
+    cells: Vec<Bounds>,
+    /// Per node, its parent (the root's is itself).
+    parent: Vec<u32>,
     len: usize,
     /// Grid the Morton codes are computed on (shared by the points and batched queries).
     frame: MortonFrame,
@@ -108,6 +124,9 @@ struct Best {
     d: f32,
     index: u32,
     slot: usize,
+    /// A node near the candidate (the leaf it was found in), where the next query's climb
+    /// begins.
+    node: usize,
 }
 
 impl Best {
@@ -138,6 +157,8 @@ impl KdTree {
                 coords: [Vec::new(), Vec::new(), Vec::new()],
                 index: Vec::new(),
                 nodes: Vec::new(),
+                cells: Vec::new(),
+                parent: Vec::new(),
                 len: 0,
                 frame: MortonFrame {
                     origin: [0.0; 3],
@@ -162,24 +183,59 @@ impl KdTree {
                 coords[a][slot] = p[a];
             }
         }
-        let mut nodes = Vec::with_capacity(4 * n / L + 2);
+        let cap = 4 * n / L + 3;
+        let blank = Node {
+            bounds: [0.0; 6],
+            a: 0,
+            b: 0,
+        };
         let mut builder = Builder {
             codes: &keys,
             idx_bits,
             coords: &coords,
-            nodes: &mut nodes,
+            nodes: Vec::with_capacity(cap),
+            axis: Vec::with_capacity(cap),
         };
-        builder.nodes.push(Node {
-            bounds: [0.0; 6],
-            child: 0,
-            start: 0,
-            end: 0,
-        });
-        builder.fill(0, 0, n);
+        builder.nodes.extend([blank, blank]);
+        builder.axis.extend([NO_AXIS, NO_AXIS]);
+        builder.fill(ROOT, 0, n);
+        let Builder { nodes, axis, .. } = builder;
+        // Cells and parents, top-down (children always come after their parent).
+        let mut cells = vec![[0.0f32; 6]; nodes.len()];
+        let mut parent = vec![ROOT as u32; nodes.len()];
+        cells[ROOT] = [
+            f32::NEG_INFINITY,
+            f32::NEG_INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::INFINITY,
+            f32::INFINITY,
+        ];
+        for i in ROOT..nodes.len() {
+            let node = nodes[i];
+            if node.is_leaf() {
+                continue;
+            }
+            let c = node.a as usize;
+            let (mut lc, mut rc) = (cells[i], cells[i]);
+            if axis[i] != NO_AXIS {
+                // Grid order is monotone in the coordinate, so the left child's points lie
+                // strictly below the right child's on the split axis.
+                let ax = axis[i] as usize;
+                lc[ax + 3] = lc[ax + 3].min(nodes[c + 1].bounds[ax]);
+                rc[ax] = rc[ax].max(nodes[c].bounds[ax + 3]);
+            }
+            cells[c] = lc;
+            cells[c + 1] = rc;
+            parent[c] = i as u32;
+            parent[c + 1] = i as u32;
+        }
         Ok(KdTree {
             coords,
             index,
             nodes,
+            cells,
+            parent,
             len: n,
             frame,
         })
@@ -202,7 +258,7 @@ impl KdTree {
             return None;
         }
         let mut stack: Stack = [(0, 0.0); STACK];
-        let best = self.nearest_from(query, self.candidate(0, query), &mut stack);
+        let best = self.nearest_from(ROOT, query, self.candidate(0, ROOT, query), &mut stack);
         Some(Neighbor {
             index: best.index,
             distance_sq: best.d,
@@ -273,13 +329,16 @@ impl KdTree {
             .par_chunks_mut(BATCH_CHUNK)
             .zip(order.par_chunks(BATCH_CHUNK))
             .for_each(|(out, ids)| {
-                let mut slot = 0;
+                let (mut slot, mut node) = (0, ROOT);
                 let mut stack: Stack = [(0, 0.0); STACK];
                 for (o, &qi) in out.iter_mut().zip(ids) {
                     let q = &queries[qi as usize];
-                    // The previous answer is a real point: its distance bounds this answer.
-                    let best = self.nearest_from(q, self.candidate(slot, q), &mut stack);
-                    slot = best.slot;
+                    // The previous answer is a real point: its distance bounds this answer,
+                    // and its leaf is where the climb to a safe starting node begins.
+                    let cand = self.candidate(slot, node, q);
+                    let start = self.start_node(node, q, cand.d);
+                    let best = self.nearest_from(start, q, cand, &mut stack);
+                    (slot, node) = (best.slot, best.node);
                     *o = Neighbor {
                         index: best.index,
                         distance_sq: best.d,
@@ -327,12 +386,37 @@ impl KdTree {
 
     /// The point in `slot` as a 1-NN candidate for `q`.
     #[inline(always)]
-    fn candidate(&self, slot: usize, q: &[f32; 3]) -> Best {
+    fn candidate(&self, slot: usize, node: usize, q: &[f32; 3]) -> Best {
         Best {
             d: d2(&self.point(slot), q),
             index: self.index[slot],
             slot,
+            node,
         }
+    }
+
+    /// The lowest ancestor of `node` (itself included) whose cell holds `q` with every face
+    /// farther than `bound_sq`: every point outside its subtree is then strictly farther from
+    /// `q` than `bound_sq`, so a search for a candidate at most that far may start there. For
+    /// a point `p` beyond a face `f` on axis `a`, `|p_a - q_a| >= |f - q_a|` holds after
+    /// rounding too (rounding is monotone), and the computed `d2(p, q) >= (p_a - q_a)²`, so the
+    /// test is exact in `f32`.
+    #[inline(always)]
+    fn start_node(&self, mut node: usize, q: &[f32; 3], bound_sq: f32) -> usize {
+        while node != ROOT {
+            let c = &self.cells[node];
+            let m = (q[0] - c[0])
+                .min(c[3] - q[0])
+                .min(q[1] - c[1])
+                .min(c[4] - q[1])
+                .min(q[2] - c[2])
+                .min(c[5] - q[2]);
+            if m > 0.0 && m * m > bound_sq {
+                return node;
+            }
+            node = self.parent[node] as usize;
+        }
+        ROOT
     }
 
     #[inline(always)]
@@ -346,21 +430,21 @@ impl KdTree {
 
     /// The best of `best` and every point: smallest distance, then lowest index.
     #[inline]
-    fn nearest_from(&self, q: &[f32; 3], mut best: Best, stack: &mut Stack) -> Best {
+    fn nearest_from(&self, start: usize, q: &[f32; 3], mut best: Best, stack: &mut Stack) -> Best {
         let mut top = 0;
-        let mut node = &self.nodes[0];
+        let mut ni = start;
         loop {
-            if node.child == 0 {
-                self.scan_leaf(node.start as usize, q, &mut best);
+            let node = &self.nodes[ni];
+            if node.is_leaf() {
+                self.scan_leaf(node.a as usize, ni, q, &mut best);
             } else {
-                let c = node.child as usize;
-                let (l, r) = (&self.nodes[c], &self.nodes[c + 1]);
-                let dl = box_d2(&l.bounds, q);
-                let dr = box_d2(&r.bounds, q);
+                let c = node.a as usize;
+                let dl = box_d2(&self.nodes[c].bounds, q);
+                let dr = box_d2(&self.nodes[c + 1].bounds, q);
                 let (near, dn, far, df) = if dl <= dr {
-                    (l, dl, c + 1, dr)
+                    (c, dl, c + 1, dr)
                 } else {
-                    (r, dr, c, dl)
+                    (c + 1, dr, c, dl)
                 };
                 // A box at exactly the bound may hold an equidistant point of lower index.
                 if dn <= best.d {
@@ -368,7 +452,7 @@ impl KdTree {
                         stack[top] = (far as u32, df);
                         top += 1;
                     }
-                    node = near;
+                    ni = near;
                     continue;
                 }
             }
@@ -379,7 +463,7 @@ impl KdTree {
                 top -= 1;
                 let (n, d) = stack[top];
                 if d <= best.d {
-                    node = &self.nodes[n as usize];
+                    ni = n as usize;
                     break;
                 }
             }
@@ -389,7 +473,7 @@ impl KdTree {
     /// Offers the [`LEAF_SIZE`] slots from `start` to `best` (a leaf and, past its end, real
     /// points of the next leaves or padding: both are harmless candidates).
     #[inline(always)]
-    fn scan_leaf(&self, start: usize, q: &[f32; 3], best: &mut Best) {
+    fn scan_leaf(&self, start: usize, node: usize, q: &[f32; 3], best: &mut Best) {
         let window = |a: usize| -> &[f32; L] {
             self.coords[a][start..start + L]
                 .try_into()
@@ -413,6 +497,7 @@ impl KdTree {
                         d: dk,
                         index,
                         slot,
+                        node,
                     };
                 }
             }
@@ -456,11 +541,11 @@ impl KdTree {
         B: Fn(&S) -> f32,
         V: FnMut(&mut S, u32, f32),
     {
-        let Some(root) = self.nodes.first() else {
+        let Some(root) = self.nodes.get(ROOT) else {
             return;
         };
         let mut stack: Stack = [(0u32, 0f32); STACK];
-        stack[0] = (0, box_d2(&root.bounds, q));
+        stack[0] = (ROOT as u32, box_d2(&root.bounds, q));
         let mut top = 1;
         while top > 0 {
             top -= 1;
@@ -469,13 +554,13 @@ impl KdTree {
                 continue;
             }
             let node = &self.nodes[ni as usize];
-            if node.child == 0 {
-                for slot in node.start as usize..node.end as usize {
+            if node.is_leaf() {
+                for slot in node.a as usize..node.b as usize {
                     visit(state, self.index[slot], d2(&self.point(slot), q));
                 }
                 continue;
             }
-            let c = node.child as usize;
+            let c = node.a as usize;
             let dl = box_d2(&self.nodes[c].bounds, q);
             let dr = box_d2(&self.nodes[c + 1].bounds, q);
             let ((near, dn), (far, df)) = if dl <= dr {
@@ -503,16 +588,21 @@ struct Builder<'a> {
     codes: &'a [u64],
     idx_bits: u32,
     coords: &'a [Vec<f32>; 3],
-    nodes: &'a mut Vec<Node>,
+    nodes: Vec<Node>,
+    /// Per node, the axis of its Morton-bit split, or [`NO_AXIS`] (leaf, or a split inside a
+    /// run of equal codes, which separates nothing in space).
+    axis: Vec<u8>,
 }
+
+const NO_AXIS: u8 = u8::MAX;
 
 impl Builder<'_> {
     /// Fills node `me` (already pushed) over slots `a..b` (non-empty); children are pushed
     /// side by side, so the second child is always `child + 1`.
     fn fill(&mut self, me: usize, a: usize, b: usize) {
-        self.nodes[me].start = a as u32;
-        self.nodes[me].end = b as u32;
         if b - a <= L {
+            self.nodes[me].a = a as u32;
+            self.nodes[me].b = b as u32;
             let mut bx = [
                 f32::INFINITY,
                 f32::INFINITY,
@@ -537,11 +627,13 @@ impl Builder<'_> {
             (a + b) / 2
         } else {
             let bit = 63 - (first ^ last).leading_zeros();
+            // Bit `bit` of the interleaved code belongs to axis `bit % 3`.
+            self.axis[me] = (bit % 3) as u8;
             a + self.codes[a..b].partition_point(|&k| (k >> shift) >> bit & 1 == 0)
         };
         let c = self.nodes.len();
-        self.nodes.push(self.nodes[me]);
-        self.nodes.push(self.nodes[me]);
+        self.nodes.extend([self.nodes[me], self.nodes[me]]);
+        self.axis.extend([NO_AXIS, NO_AXIS]);
         self.fill(c, a, mid);
         self.fill(c + 1, mid, b);
         let (l, r) = (self.nodes[c].bounds, self.nodes[c + 1].bounds);
@@ -551,7 +643,8 @@ impl Builder<'_> {
             u[ax + 3] = l[ax + 3].max(r[ax + 3]);
         }
         self.nodes[me].bounds = u;
-        self.nodes[me].child = c as u32;
+        self.nodes[me].a = c as u32;
+        self.nodes[me].b = 0;
     }
 }
 
