@@ -6,7 +6,8 @@
 //!   touches the file system.
 //! * [`voxel`]: MinkowskiEngine-style quantization and Open3D-style centroid downsampling
 //!   (method-spec §3.2, §9).
-//! * [`KdTree`]: exact k-NN, radius and hybrid search over kiddo, single and batched.
+//! * [`KdTree`]: exact k-NN, radius and hybrid search (a Morton-ordered radix tree), single and
+//!   batched.
 //! * [`overlap_ratio`]: the overlap of two clouds under a transform (LoKITTI selection).
 //!
 //! **Invariants.** No candle, no config files, no printing (diagnostics go to `tracing`).

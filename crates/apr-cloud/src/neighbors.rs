@@ -3,24 +3,26 @@
 //! A purpose-built index rather than a wrapper: on LiDAR data (120k reference points, 100k
 //! queries from a second scan) kiddo 6.3's `nearest_one` measured 2–3× slower than the
 //! project's first k-d tree (docs/PERFORMANCE.md), and 1-NN of whole scans is the inner loop of
-//! ICP, overlap ratios, Chamfer targets and positive-pair mining. [`KdTree`] keeps its name, but
-//! since the 1-NN speed work it is a bounding-volume hierarchy over Morton-ordered leaves, which
-//! builds in a few linear passes instead of a median recursion:
+//! ICP, overlap ratios, Chamfer targets and positive-pair mining. [`KdTree`] keeps its name;
+//! since the 1-NN speed work it is a binary radix tree over Morton-sorted points, which builds
+//! in a few linear passes instead of a median recursion:
 //!
 //! * the points are sorted by the Morton (Z-order) code of a cubic grid over their bounding box
-//!   (an LSD radix sort, stable, so equal codes keep their input order) and cut into leaves of
-//!   [`LEAF_SIZE`] consecutive points, stored structure-of-arrays so a leaf's distances are one
-//!   auto-vectorised loop;
-//! * the leaves are the bottom of an implicit complete binary tree (heap order, node `i` has
-//!   children `2i` and `2i + 1`); every node stores the tight bounding box of its points, and a
-//!   descent prunes a node when the squared distance from the query to its box exceeds the
-//!   current bound. The box distance is computed with the same operations, in the same order,
-//!   as a point's distance, so by monotonicity of IEEE rounding it never exceeds the `f32`
-//!   distance of any point inside: pruning is exact, not approximately so;
-//! * batched 1-NN queries are processed in the same Morton order, and each query starts from the
-//!   previous query's answer as its candidate (its distance is a valid upper bound), which on
-//!   scan data prunes most of the tree before the first leaf is read. Results are returned in
-//!   query order.
+//!   (a stable LSD radix sort) and stored structure-of-arrays in that order, so a leaf's
+//!   distances are one auto-vectorised loop over a fixed window of [`LEAF_SIZE`] lanes;
+//! * a node splits its slot range where the highest differing Morton bit flips: a midpoint
+//!   split of its octree cell along one axis, so siblings never overlap (a run of equal codes,
+//!   which only duplicates or near-duplicates produce, is split at its middle). Every node
+//!   stores the tight box of its points, and a descent prunes a node when the squared distance
+//!   from the query to that box exceeds the current bound. The box distance is computed with
+//!   the same operations, in the same order, as a point's distance, so by monotonicity of IEEE
+//!   rounding it never exceeds the `f32` distance of any point inside: pruning is exact, not
+//!   approximately so;
+//! * batched 1-NN queries are processed in the same Morton order. Each query starts from the
+//!   previous query's answer as its candidate (its distance is a valid upper bound), climbs from
+//!   that answer's leaf to the lowest ancestor whose split cell holds the query's candidate ball
+//!   with room to spare (every point outside that subtree is then provably farther), and
+//!   searches only that subtree. Results are returned in query order.
 //!
 //! Distances are *squared* wherever they are returned (`distance_sq`, [m²]); radius arguments
 //! are plain metres. All queries are exact. **Ties** (points at exactly the same `f32` squared
@@ -43,7 +45,7 @@ pub struct Neighbor {
 }
 
 /// Number of points in a leaf (the last real leaf may hold fewer).
-pub const LEAF_SIZE: usize = 8;
+pub const LEAF_SIZE: usize = 16;
 const L: usize = LEAF_SIZE;
 
 /// Queries per parallel task in the batched 1-NN (each task warm-starts within itself).
@@ -57,6 +59,17 @@ type Bounds = [f32; 6];
 const STACK: usize = 100;
 
 type Stack = [(u32, f32); STACK];
+
+/// A node's exclusion cell (see `KdTree::cells`) and its parent, read together on a climb.
+/// Below a split inside a run of equal Morton codes the sibling's points share the cell, so
+/// such nodes get an empty cell (`[+inf; 3]`, `[-inf; 3]`), which no query is safely inside.
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(32))]
+struct Cell {
+    bounds: Bounds,
+    /// The parent node (the root's is itself).
+    parent: u32,
+}
 
 /// Index of the root in `nodes` (slot 0 is a dummy, so that sibling pairs share a cache line).
 const ROOT: usize = 1;
@@ -92,9 +105,7 @@ pub struct KdTree {
     /// Per node, a box outside of which every point not in the node's subtree lies (on or
     /// beyond one of its faces): the split planes of its ancestors, taken from the sibling's
     /// tight box. Lets a batched query start below the root (see `start_node`).
-    cells: Vec<Bounds>,
-    /// Per node, its parent (the root's is itself).
-    parent: Vec<u32>,
+    cells: Vec<Cell>,
     len: usize,
     /// Grid the Morton codes are computed on (shared by the points and batched queries).
     frame: MortonFrame,
@@ -158,7 +169,6 @@ impl KdTree {
                 index: Vec::new(),
                 nodes: Vec::new(),
                 cells: Vec::new(),
-                parent: Vec::new(),
                 len: 0,
                 frame: MortonFrame {
                     origin: [0.0; 3],
@@ -201,15 +211,13 @@ impl KdTree {
         builder.fill(ROOT, 0, n);
         let Builder { nodes, axis, .. } = builder;
         // Cells and parents, top-down (children always come after their parent).
-        let mut cells = vec![[0.0f32; 6]; nodes.len()];
-        let mut parent = vec![ROOT as u32; nodes.len()];
-        cells[ROOT] = [
-            f32::NEG_INFINITY,
-            f32::NEG_INFINITY,
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-            f32::INFINITY,
-            f32::INFINITY,
+        let inf = f32::INFINITY;
+        let mut cells = vec![
+            Cell {
+                bounds: [-inf, -inf, -inf, inf, inf, inf],
+                parent: ROOT as u32,
+            };
+            nodes.len()
         ];
         for i in ROOT..nodes.len() {
             let node = nodes[i];
@@ -217,25 +225,28 @@ impl KdTree {
                 continue;
             }
             let c = node.a as usize;
-            let (mut lc, mut rc) = (cells[i], cells[i]);
-            if axis[i] != NO_AXIS {
+            let cell = cells[i].bounds;
+            let (lc, rc) = if axis[i] == NO_AXIS {
+                let empty = [inf, inf, inf, -inf, -inf, -inf];
+                (empty, empty)
+            } else {
                 // Grid order is monotone in the coordinate, so the left child's points lie
                 // strictly below the right child's on the split axis.
                 let ax = axis[i] as usize;
+                let (mut lc, mut rc) = (cell, cell);
                 lc[ax + 3] = lc[ax + 3].min(nodes[c + 1].bounds[ax]);
                 rc[ax] = rc[ax].max(nodes[c].bounds[ax + 3]);
-            }
-            cells[c] = lc;
-            cells[c + 1] = rc;
-            parent[c] = i as u32;
-            parent[c + 1] = i as u32;
+                (lc, rc)
+            };
+            let parent = i as u32;
+            cells[c] = Cell { bounds: lc, parent };
+            cells[c + 1] = Cell { bounds: rc, parent };
         }
         Ok(KdTree {
             coords,
             index,
             nodes,
             cells,
-            parent,
             len: n,
             frame,
         })
@@ -404,7 +415,8 @@ impl KdTree {
     #[inline(always)]
     fn start_node(&self, mut node: usize, q: &[f32; 3], bound_sq: f32) -> usize {
         while node != ROOT {
-            let c = &self.cells[node];
+            let cell = &self.cells[node];
+            let c = &cell.bounds;
             let m = (q[0] - c[0])
                 .min(c[3] - q[0])
                 .min(q[1] - c[1])
@@ -414,7 +426,7 @@ impl KdTree {
             if m > 0.0 && m * m > bound_sq {
                 return node;
             }
-            node = self.parent[node] as usize;
+            node = cell.parent as usize;
         }
         ROOT
     }
@@ -843,6 +855,131 @@ mod tests {
             KdTree::new(&[[0.0, f32::NAN, 0.0]]),
             Err(Error::NonFinitePoint { index: 0, .. })
         ));
+    }
+
+    /// Brute-force 1-NN: the first index of the minimum distance.
+    fn brute_nearest(pts: &[[f32; 3]], q: &[f32; 3]) -> Neighbor {
+        let mut best = Neighbor {
+            index: 0,
+            distance_sq: f32::INFINITY,
+        };
+        for (i, p) in pts.iter().enumerate() {
+            let d = dist_sq(p, q);
+            if d < best.distance_sq {
+                best = Neighbor {
+                    index: i as u32,
+                    distance_sq: d,
+                };
+            }
+        }
+        best
+    }
+
+    /// Batched and single 1-NN must equal brute force exactly: distance and index (the lowest
+    /// among equidistant points).
+    fn assert_nearest_is_brute_force(pts: &[[f32; 3]], queries: &[[f32; 3]]) {
+        let tree = KdTree::new(pts).unwrap();
+        let batch = tree.nearest_batch(queries).unwrap();
+        for (q, got) in queries.iter().zip(&batch) {
+            let want = brute_nearest(pts, q);
+            assert_eq!(*got, want, "query {q:?}");
+            assert_eq!(tree.nearest(q).unwrap(), want, "query {q:?}");
+        }
+    }
+
+    #[test]
+    fn nearest_batch_equals_brute_force_on_random_cloud() {
+        let pts = random_points(20_000, 11);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        // Queries inside and well outside the cloud's box, plus queries on points.
+        let mut queries: Vec<[f32; 3]> = (0..4000)
+            .map(|_| {
+                [
+                    rng.random_range(-30.0..30.0),
+                    rng.random_range(-30.0..30.0),
+                    rng.random_range(-6.0..6.0),
+                ]
+            })
+            .collect();
+        queries.extend(pts.iter().step_by(17).copied());
+        assert_nearest_is_brute_force(&pts, &queries);
+    }
+
+    /// Clustered points with exact duplicates, a cluster of distinct points inside one Morton
+    /// cell (more than a leaf, so it is split inside a run of equal codes), and a lattice whose
+    /// half-integer queries are equidistant from several points.
+    fn clustered_cloud(seed: u64) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut pts = Vec::new();
+        let mut queries = Vec::new();
+        for _ in 0..40 {
+            let c: [f32; 3] = [
+                rng.random_range(-50.0..50.0),
+                rng.random_range(-50.0..50.0),
+                rng.random_range(-3.0..3.0),
+            ];
+            let spread = rng.random_range(0.01..0.5f32);
+            for _ in 0..150 {
+                let p = c.map(|x| x + rng.random_range(-spread..spread));
+                // Up to three exact copies of each point.
+                for _ in 0..rng.random_range(1..4) {
+                    pts.push(p);
+                }
+                queries.push(p.map(|x| x + rng.random_range(-spread..spread) * 0.3));
+            }
+        }
+        let tight = [12.5f32, -7.25, 1.0];
+        for i in 0..(5 * LEAF_SIZE) {
+            pts.push(tight.map(|x| x + (i as f32) * 1e-5));
+            queries.push(tight.map(|x| x + (i as f32) * 1e-5 + rng.random_range(-4e-5..4e-5)));
+        }
+        for x in -3..=3 {
+            for y in -3..=3 {
+                for z in 0..2 {
+                    pts.push([x as f32, y as f32, z as f32]);
+                    queries.push([x as f32 + 0.5, y as f32 + 0.5, z as f32 + 0.5]);
+                    queries.push([x as f32 + 0.5, y as f32, z as f32]);
+                }
+            }
+        }
+        queries.extend(pts.iter().step_by(7).copied());
+        (pts, queries)
+    }
+
+    #[test]
+    fn nearest_batch_equals_brute_force_on_clustered_data_with_duplicates() {
+        for seed in [21, 22] {
+            let (pts, queries) = clustered_cloud(seed);
+            assert_nearest_is_brute_force(&pts, &queries);
+        }
+    }
+
+    #[test]
+    fn knn_and_within_order_ties_by_index() {
+        let (pts, queries) = clustered_cloud(23);
+        let tree = KdTree::new(&pts).unwrap();
+        for q in queries.iter().step_by(5) {
+            let mut want: Vec<(f32, u32)> = pts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (dist_sq(p, q), i as u32))
+                .collect();
+            want.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let got: Vec<(f32, u32)> = tree
+                .knn(q, 9)
+                .iter()
+                .map(|n| (n.distance_sq, n.index))
+                .collect();
+            assert_eq!(got, want[..9]);
+            let r = 0.75f32;
+            let got: Vec<(f32, u32)> = tree
+                .within(q, r)
+                .iter()
+                .map(|n| (n.distance_sq, n.index))
+                .collect();
+            let inside: Vec<(f32, u32)> = want.iter().copied().filter(|e| e.0 <= r * r).collect();
+            assert_eq!(got, inside);
+        }
     }
 
     #[test]
