@@ -47,6 +47,8 @@ pub struct Neighbor {
 /// Number of points in a leaf (the last real leaf may hold fewer).
 pub const LEAF_SIZE: usize = 16;
 const L: usize = LEAF_SIZE;
+// Leaves are scanned in quarters of four lanes and their minima found through a `u32` mask.
+const _: () = assert!(LEAF_SIZE.is_multiple_of(4) && LEAF_SIZE <= 32);
 
 /// Queries per parallel task in the batched 1-NN (each task warm-starts within itself).
 const BATCH_CHUNK: usize = 1024;
@@ -122,11 +124,24 @@ fn d2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
 #[inline(always)]
 fn box_d2(b: &Bounds, q: &[f32; 3]) -> f32 {
     let o = [
-        (b[0] - q[0]).max(q[0] - b[3]).max(0.0),
-        (b[1] - q[1]).max(q[1] - b[4]).max(0.0),
-        (b[2] - q[2]).max(q[2] - b[5]).max(0.0),
+        fmax(fmax(b[0] - q[0], q[0] - b[3]), 0.0),
+        fmax(fmax(b[1] - q[1], q[1] - b[4]), 0.0),
+        fmax(fmax(b[2] - q[2], q[2] - b[5]), 0.0),
     ];
     o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
+}
+
+/// `max` as one instruction (`maxss`); unlike `f32::max` it makes no promise about NaN, which
+/// only a NaN query can produce (its distances are NaN and it gets an unspecified neighbour).
+#[inline(always)]
+fn fmax(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
+/// `min` as one instruction (`minss`); see [`fmax`].
+#[inline(always)]
+fn fmin(a: f32, b: f32) -> f32 {
+    if a < b { a } else { b }
 }
 
 /// The best 1-NN candidate so far.
@@ -185,13 +200,22 @@ impl KdTree {
             vec![f32::INFINITY; n + L],
         ];
         let mut index = vec![u32::MAX; n + L];
-        for (slot, &key) in keys.iter().enumerate() {
-            let i = (key & idx_mask) as u32;
-            let p = points[i as usize];
-            index[slot] = i;
-            for a in 0..3 {
-                coords[a][slot] = p[a];
-            }
+        {
+            let [xs, ys, zs] = &mut coords;
+            const GATHER: usize = 4096;
+            xs[..n]
+                .par_chunks_mut(GATHER)
+                .zip(ys[..n].par_chunks_mut(GATHER))
+                .zip(zs[..n].par_chunks_mut(GATHER))
+                .zip(index[..n].par_chunks_mut(GATHER))
+                .zip(keys.par_chunks(GATHER))
+                .for_each(|((((xs, ys), zs), ids), ks)| {
+                    for (k, &key) in ks.iter().enumerate() {
+                        let i = (key & idx_mask) as u32;
+                        let p = points[i as usize];
+                        (ids[k], xs[k], ys[k], zs[k]) = (i, p[0], p[1], p[2]);
+                    }
+                });
         }
         let cap = 4 * n / L + 3;
         let blank = Node {
@@ -340,10 +364,11 @@ impl KdTree {
             .par_chunks_mut(BATCH_CHUNK)
             .zip(order.par_chunks(BATCH_CHUNK))
             .for_each(|(out, ids)| {
+                // Gathered first: the loads overlap here, not inside the dependent search loop.
+                let qs: Vec<[f32; 3]> = ids.iter().map(|&qi| queries[qi as usize]).collect();
                 let (mut slot, mut node) = (0, ROOT);
                 let mut stack: Stack = [(0, 0.0); STACK];
-                for (o, &qi) in out.iter_mut().zip(ids) {
-                    let q = &queries[qi as usize];
+                for (o, q) in out.iter_mut().zip(&qs) {
                     // The previous answer is a real point: its distance bounds this answer,
                     // and its leaf is where the climb to a safe starting node begins.
                     let cand = self.candidate(slot, node, q);
@@ -417,12 +442,13 @@ impl KdTree {
         while node != ROOT {
             let cell = &self.cells[node];
             let c = &cell.bounds;
-            let m = (q[0] - c[0])
-                .min(c[3] - q[0])
-                .min(q[1] - c[1])
-                .min(c[4] - q[1])
-                .min(q[2] - c[2])
-                .min(c[5] - q[2]);
+            let m = fmin(
+                fmin(
+                    fmin(q[0] - c[0], c[3] - q[0]),
+                    fmin(q[1] - c[1], c[4] - q[1]),
+                ),
+                fmin(q[2] - c[2], c[5] - q[2]),
+            );
             if m > 0.0 && m * m > bound_sq {
                 return node;
             }
@@ -499,19 +525,37 @@ impl KdTree {
             let dz = zs[k] - q[2];
             *dk = dx * dx + dy * dy + dz * dz;
         }
-        let min = d.iter().fold(f32::INFINITY, |m, &x| m.min(x));
+        // Lane-wise minimum of the four quarters (vectorises), then of four values.
+        let mut m4 = [f32::INFINITY; 4];
+        for chunk in d.chunks_exact(4) {
+            for (m, &x) in m4.iter_mut().zip(chunk) {
+                *m = fmin(*m, x);
+            }
+        }
+        let min = fmin(fmin(m4[0], m4[1]), fmin(m4[2], m4[3]));
         if min <= best.d {
+            // The leaf's best is (min, lowest index among the lanes at min).
+            let mut at_min = 0u32;
             for (k, &dk) in d.iter().enumerate() {
-                let slot = start + k;
-                let index = self.index[slot];
-                if best.beaten_by(dk, index) {
-                    *best = Best {
-                        d: dk,
-                        index,
-                        slot,
-                        node,
-                    };
+                at_min |= u32::from(dk == min) << k;
+            }
+            let mut k = at_min.trailing_zeros() as usize;
+            let mut index = self.index[start + k];
+            let mut rest = at_min & at_min.wrapping_sub(1);
+            while rest != 0 {
+                let j = rest.trailing_zeros() as usize;
+                if self.index[start + j] < index {
+                    (k, index) = (j, self.index[start + j]);
                 }
+                rest &= rest - 1;
+            }
+            if best.beaten_by(min, index) {
+                *best = Best {
+                    d: min,
+                    index,
+                    slot: start + k,
+                    node,
+                };
             }
         }
     }
@@ -682,7 +726,8 @@ impl MortonFrame {
     /// points outside the frame (queries) are clamped to its faces.
     fn sorted_keys(&self, points: &[[f32; 3]]) -> (Vec<u64>, u32) {
         let idx_bits = (usize::BITS - points.len().saturating_sub(1).leading_zeros()).max(1);
-        let bits = ((64 - idx_bits) / 3).min(21);
+        // 13 bits per axis (a cell of 2 cm on a 160 m scan) keep the sort at three passes.
+        let bits = ((64 - idx_bits) / 3).min(13);
         let cells = ((1u32 << bits) - 1) as f32;
         let scale = if self.extent > 0.0 {
             cells / self.extent
@@ -713,14 +758,28 @@ impl MortonFrame {
     }
 }
 
+/// `SPREAD[v]`: the 10 bits of `v` moved to every third bit.
+static SPREAD: [u32; 1024] = {
+    let mut t = [0u32; 1024];
+    let mut v = 0;
+    while v < 1024 {
+        let mut bit = 0;
+        while bit < 10 {
+            t[v] |= (((v >> bit) & 1) as u32) << (3 * bit);
+            bit += 1;
+        }
+        v += 1;
+    }
+    t
+};
+
 /// The low 21 bits of `v`, spread to every third bit.
+#[inline(always)]
 fn spread(v: u32) -> u64 {
-    let mut x = (v & 0x1f_ffff) as u64;
-    x = (x | x << 32) & 0x001f_0000_0000_ffff;
-    x = (x | x << 16) & 0x001f_0000_ff00_00ff;
-    x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
-    x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
-    (x | x << 2) & 0x1249_2492_4924_9249
+    let v = v as usize;
+    SPREAD[v & 1023] as u64
+        | (SPREAD[(v >> 10) & 1023] as u64) << 30
+        | (SPREAD[(v >> 20) & 1] as u64) << 60
 }
 
 /// Stable LSD radix sort of `keys` by bits `lo..lo + width` (the bits above must be zero).
@@ -734,7 +793,7 @@ fn radix_sort(keys: &mut Vec<u64>, lo: u32, width: u32) {
         keys.sort_unstable();
         return;
     }
-    let passes = width.div_ceil(12);
+    let passes = width.div_ceil(13);
     let digit = width.div_ceil(passes);
     let buckets = 1usize << digit;
     let mask = (buckets - 1) as u64;
