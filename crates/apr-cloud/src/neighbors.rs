@@ -722,7 +722,7 @@ impl MortonFrame {
     }
 
     /// Keys `code << idx_bits | i` sorted by code (stable: equal codes in index order), and
-    /// `idx_bits`. Codes interleave as many bits per axis (at most 21) as fit beside the index;
+    /// `idx_bits`. Codes interleave as many bits per axis (at most 13) as fit beside the index;
     /// points outside the frame (queries) are clamped to its faces.
     fn sorted_keys(&self, points: &[[f32; 3]]) -> (Vec<u64>, u32) {
         let idx_bits = (usize::BITS - points.len().saturating_sub(1).leading_zeros()).max(1);
