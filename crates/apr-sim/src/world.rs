@@ -18,6 +18,8 @@ use parry3d::partitioning::{Bvh, BvhBuildStrategy};
 use parry3d::query::Ray;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use std::sync::OnceLock;
 
 use crate::config::WorldConfig;
 use crate::geom::{self, V2};
@@ -475,17 +477,127 @@ impl Scene {
 }
 
 /// The scene as seen from one point: the primitives within range, split into azimuth
-/// sectors around the point ([`crate::sectors`]), one small BVH per sector, plus the
-/// terrain's horizon from there.
+/// sectors around the point ([`crate::sectors`]), plus the terrain's horizon from there.
 ///
-/// A ray walks its sector's tree of a few dozen leaves instead of the town's; the nearest hit
-/// is the same as through the town's BVH.
+/// A ray meets only what its sector lists, a few dozen primitives instead of the town's. Each
+/// sector keeps its primitives' boxes as flat arrays ([`SectorList`]), which a ray tests all
+/// at once; the parry BVH over the same boxes, which answers the rays the flat test cannot
+/// decide, is built the first time such a ray comes ([`Scene::first_in`]).
 #[derive(Debug)]
 pub(crate) struct View {
-    origin: [f32; 2],
-    /// Per sector: its BVH over local leaf ids and the primitives they stand for.
-    sectors: Vec<(Bvh, Vec<u32>)>,
+    origin: [f32; 3],
+    sectors: Vec<SectorList>,
     horizon: Horizon,
+}
+
+/// Boxes per [`Chunk`].
+const LANES: usize = 8;
+/// Coordinate of the padding boxes of the last chunk: a point so far away that no ray within
+/// range reaches it.
+const FAR_AWAY: f32 = 1e30;
+
+/// Factor on the gaps a ray's bound is compared with ([`SectorList`]): it covers direction
+/// components up to 1 + 1e-6 and the rounding of the product.
+const GAP_SHRINK: f32 = 0.99999;
+
+/// [`LANES`] primitive boxes as structure-of-arrays, for testing a ray against all of them
+/// at once.
+#[derive(Debug, Clone, Copy)]
+struct Chunk {
+    mins: [[f32; LANES]; 3],
+    maxs: [[f32; LANES]; 3],
+    /// The smallest [`SectorList`] gap of the chunk's boxes.
+    gap: f32,
+}
+
+/// The primitives of one sector: their ids in ascending order with the parry BVH over their
+/// boxes in that order (built on first use), and the same primitives sorted by their gap
+/// from the view's origin, with their boxes in [`Chunk`]s (the last one padded with boxes at
+/// [`FAR_AWAY`]).
+///
+/// The gap of a box is the larger of its horizontal axis gaps from the origin `o`:
+/// `mins_a − o_a` when positive, `o_a − maxs_a` when positive, else 0, for `a` in x, y (in
+/// `f32`). parry's slab test of a ray from `o` that enters the box gives an entry distance
+/// of at least the gap: along an axis where the box lies ahead of `o`, the slab entry is that
+/// same difference times `|1 / d_a| ≥ 1`, rounded (monotone), and the entry is the largest
+/// slab entry. So a ray from `o` with bound `b` need not look at boxes with a gap ≥ `b`
+/// (times [`GAP_SHRINK`], for unit directions whose components round above 1).
+#[derive(Debug)]
+struct SectorList {
+    prims: Vec<u32>,
+    bvh: OnceLock<Bvh>,
+    by_gap: Vec<u32>,
+    chunks: Vec<Chunk>,
+}
+
+impl SectorList {
+    fn new(prims: Vec<u32>, prim_aabbs: &[Aabb], origin: [f32; 3]) -> SectorList {
+        let gap = |p: u32| {
+            let bb = &prim_aabbs[p as usize];
+            let mut g = 0f32;
+            for a in 0..2 {
+                g = g.max(bb.mins[a] - origin[a]).max(origin[a] - bb.maxs[a]);
+            }
+            g
+        };
+        let mut by_gap: Vec<(f32, u32)> = prims.iter().map(|&p| (gap(p), p)).collect();
+        by_gap.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let chunks = by_gap
+            .chunks(LANES)
+            .map(|part| {
+                let mut c = Chunk {
+                    mins: [[FAR_AWAY; LANES]; 3],
+                    maxs: [[FAR_AWAY; LANES]; 3],
+                    // Shrunk a little: a direction component may exceed 1 by a rounding.
+                    gap: part[0].0 * GAP_SHRINK,
+                };
+                for (l, &(_, p)) in part.iter().enumerate() {
+                    let bb = &prim_aabbs[p as usize];
+                    for a in 0..3 {
+                        c.mins[a][l] = bb.mins[a];
+                        c.maxs[a][l] = bb.maxs[a];
+                    }
+                }
+                c
+            })
+            .collect();
+        SectorList {
+            prims,
+            bvh: OnceLock::new(),
+            by_gap: by_gap.into_iter().map(|(_, p)| p).collect(),
+            chunks,
+        }
+    }
+
+    fn bvh(&self, prim_aabbs: &[Aabb]) -> &Bvh {
+        self.bvh.get_or_init(|| {
+            let aabbs: Vec<Aabb> = self.prims.iter().map(|&p| prim_aabbs[p as usize]).collect();
+            Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs)
+        })
+    }
+}
+
+/// What the flat test of a sector found for a ray ([`Scene::first_flat`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Flat {
+    /// The BVH walk finds this hit (distance, primitive).
+    Hit(f32, u32),
+    /// The BVH walk finds nothing.
+    Miss,
+    /// A near-tie the flat test does not settle: ask the BVH.
+    Undecided,
+}
+
+/// parry's inverse ray direction for its SIMD box test (`SimdInvRay`): `1 / d`, with
+/// components below `f32::EPSILON` in magnitude replaced by `±1 / f32::EPSILON`.
+fn inverse_direction(dir: GVec) -> [f32; 3] {
+    [dir.x, dir.y, dir.z].map(|r| {
+        if r.abs() < f32::EPSILON {
+            r.signum() / f32::EPSILON
+        } else {
+            1.0 / r
+        }
+    })
 }
 
 impl Scene {
@@ -521,21 +633,21 @@ impl Scene {
             for_each_sector(span, |k| per_sector[k].push(p));
         }
         let sectors = per_sector
-            .into_iter()
-            .map(|prims| {
-                let aabbs: Vec<Aabb> = prims.iter().map(|&p| self.prim_aabbs[p as usize]).collect();
-                (Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs), prims)
-            })
+            .into_par_iter()
+            .map(|prims| SectorList::new(prims, &self.prim_aabbs, origin))
             .collect();
         View {
-            origin: [origin[0], origin[1]],
+            origin,
             sectors,
             horizon: Horizon::default(),
         }
     }
 
     /// [`Scene::first`] for a ray from the view's origin (or from a point further along such
-    /// a ray), through its sector's BVH.
+    /// a ray) in azimuth sector `sector`: exactly what the sector's parry BVH walk
+    /// (`Bvh::cast_ray` over the sector's boxes, each leaf cast with [`Primitive::cast`])
+    /// returns, ties included. The flat test ([`Scene::first_flat`]) settles almost every
+    /// ray; the others walk the BVH.
     pub(crate) fn first_in(
         &self,
         view: &View,
@@ -549,14 +661,104 @@ impl Scene {
             let (dx, dy) = (ray.origin.x - view.origin[0], ray.origin.y - view.origin[1]);
             (dx * ray.dir.y - dy * ray.dir.x).abs() < 1e-2
         });
-        let (bvh, prims) = &view.sectors[sector];
-        if prims.is_empty() {
+        let list = &view.sectors[sector];
+        let from_origin = [ray.origin.x, ray.origin.y, ray.origin.z] == view.origin;
+        match self.first_flat(list, ray, bound, from_origin) {
+            Flat::Hit(t, p) => Some((t, p)),
+            Flat::Miss => None,
+            Flat::Undecided => self.first_walk(list, ray, bound),
+        }
+    }
+
+    /// The sector's parry BVH walk (the reference [`Scene::first_in`] must agree with).
+    fn first_walk(&self, list: &SectorList, ray: &Ray, bound: f32) -> Option<(f32, u32)> {
+        if list.prims.is_empty() {
             return None;
         }
-        let (leaf, t) = bvh.cast_ray(ray, bound, |leaf, best| {
-            self.prims[prims[leaf as usize] as usize].cast(ray, best)
-        })?;
+        let prims = &list.prims;
+        let (leaf, t) = list
+            .bvh(&self.prim_aabbs)
+            .cast_ray(ray, bound, |leaf, best| {
+                self.prims[prims[leaf as usize] as usize].cast(ray, best)
+            })?;
         Some((t, prims[leaf as usize]))
+    }
+
+    /// The flat test: parry's SIMD slab test (`BvhNode::cast_inv_ray_simd`, the same
+    /// operations, so the same entry distance `s`) on every box of the sector, then the exact
+    /// cast of every primitive whose box the ray enters before `bound`. With `m` the nearest
+    /// of those hits (primitive `q`, box entry `s_q`) and `m₂` the nearest hit of any other
+    /// primitive (`bound` when none is nearer), the walk returns `(m, q)` whenever
+    /// `m < m₂`, `s_q < m₂` and `m < bound`:
+    ///
+    /// * a node's box contains its children's boxes, and the rounded slab operations are
+    ///   monotone, so no ancestor of `q` scores more than `s_q`;
+    /// * the walk's bound starts at `bound` and only drops to hits it accepts, each the exact
+    ///   cast of a primitive whose box scored below `bound`, i.e. one tested here, so it never
+    ///   drops to `s_q` or below before `q` is reached: `q` is tested;
+    /// * a primitive's cast distance does not depend on the limit it is given (parry's box and
+    ///   ball casts and [`crate::shape::cylinder_cast`] only filter by it), so `q`'s test gives `m`,
+    ///   below the bound then; afterwards nothing at `m₂ > m` or beyond replaces it.
+    ///
+    /// With no hit before `bound` the walk finds none either. Otherwise (a tie): undecided.
+    fn first_flat(&self, list: &SectorList, ray: &Ray, bound: f32, from_origin: bool) -> Flat {
+        let inv = inverse_direction(ray.dir);
+        let o = [ray.origin.x, ray.origin.y, ray.origin.z];
+        // (m, q, s_q) and m₂.
+        let mut best: Option<(f32, u32, f32)> = None;
+        let mut second = f32::INFINITY;
+        for (c, chunk) in list.chunks.iter().enumerate() {
+            // Chunks come by increasing gap (see `SectorList`).
+            if from_origin && chunk.gap >= bound {
+                break;
+            }
+            let mut entry = [f32::NEG_INFINITY; LANES];
+            let mut exit = [f32::INFINITY; LANES];
+            for a in 0..3 {
+                let (lo, hi) = (&chunk.mins[a], &chunk.maxs[a]);
+                for l in 0..LANES {
+                    let t1 = (lo[l] - o[a]) * inv[a];
+                    let t2 = (hi[l] - o[a]) * inv[a];
+                    // min and max of numbers (no NaN here), as branch-free selects.
+                    let (near, far) = if t1 < t2 { (t1, t2) } else { (t2, t1) };
+                    entry[l] = if near > entry[l] { near } else { entry[l] };
+                    exit[l] = if far < exit[l] { far } else { exit[l] };
+                }
+            }
+            let mut mask = 0u32;
+            for l in 0..LANES {
+                let hit = exit[l] >= entry[l] && exit[l] >= 0.0 && entry[l] < bound;
+                mask |= u32::from(hit) << l;
+            }
+            while mask != 0 {
+                let l = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let Some(&p) = list.by_gap.get(c * LANES + l) else {
+                    continue;
+                };
+                let Some(t) = self.prims[p as usize].cast(ray, bound) else {
+                    continue;
+                };
+                match best {
+                    Some((m, _, _)) if t >= m => second = second.min(t),
+                    _ => {
+                        if let Some((m, _, _)) = best {
+                            second = second.min(m);
+                        }
+                        best = Some((t, p, entry[l]));
+                    }
+                }
+            }
+        }
+        let Some((m, q, s_q)) = best else {
+            return Flat::Miss;
+        };
+        let limit = second.min(bound);
+        if m < limit && s_q < limit {
+            Flat::Hit(m, q)
+        } else {
+            Flat::Undecided
+        }
     }
 }
 
@@ -1385,6 +1587,91 @@ mod tests {
             }
         }
         assert!(hits > 4000, "{hits}");
+    }
+
+    #[test]
+    fn flat_sector_test_returns_exactly_what_the_sector_bvh_walk_returns() {
+        use parry3d::math::Pose as GPose;
+        let w = World::generate(&small(), 21).unwrap();
+        let s = &w.network.streets[3];
+        let (p, _) = s.line.at(0.6 * s.line.length());
+        let o = [
+            p[0] as f32,
+            p[1] as f32,
+            w.ground_height(p[0], p[1]) as f32 + 1.73,
+        ];
+        let view = w.scene.view(o, 80.0);
+        let (mut decided, mut hits) = (0, 0);
+        for k in 0..20000 {
+            let az = k as f32 * 0.377 + 0.0007 * k as f32;
+            let el = (-25.0 + 30.0 * ((k * 53 % 1000) as f32 / 1000.0)).to_radians();
+            let d = GVec::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+            // Rays from the origin, and every third from further along (past a window).
+            let start = if k % 3 == 0 {
+                0.7 * (k % 7) as f32
+            } else {
+                0.0
+            };
+            let ray = Ray::new(GVec::from(o) + d * start, d);
+            let bound = [80.0, 12.0, 3.5][k % 3];
+            let list = &view.sectors[sector_of(d.x, d.y)];
+            let walk = w.scene.first_walk(list, &ray, bound);
+            let from_origin = start == 0.0;
+            match w.scene.first_flat(list, &ray, bound, from_origin) {
+                Flat::Hit(t, q) => {
+                    decided += 1;
+                    hits += 1;
+                    assert_eq!(walk.map(|h| (h.0.to_bits(), h.1)), Some((t.to_bits(), q)));
+                }
+                Flat::Miss => {
+                    decided += 1;
+                    assert_eq!(walk, None, "ray {k}");
+                }
+                Flat::Undecided => {}
+            }
+            assert_eq!(
+                w.scene.first_in(&view, sector_of(d.x, d.y), &ray, bound),
+                walk
+            );
+        }
+        assert!(
+            hits > 4000 && decided > 19900,
+            "{hits} hits, {decided} decided"
+        );
+
+        // Two copies of one box: an exact tie, which only the walk settles (the copy it meets
+        // first), and a box just behind.
+        let wall = |x: f32, instance: u16| {
+            Primitive::cuboid(
+                [0.2, 3.0, 2.0],
+                GPose::from_translation(GVec::new(x, 0.0, 1.0)),
+                Class::Building,
+                0.5,
+                instance,
+            )
+        };
+        let prims = vec![wall(10.0, 1), wall(10.0, 2), wall(10.5, 3)];
+        let scene = Scene::new(prims, vec![[0, 1], [1, 2], [2, 3]]);
+        let view = scene.view([0.0, 0.0, 1.0], 50.0);
+        let ray = Ray::new(GVec::new(0.0, 0.0, 1.0), GVec::X);
+        let list = &view.sectors[sector_of(1.0, 0.0)];
+        assert_eq!(scene.first_flat(list, &ray, 50.0, true), Flat::Undecided);
+        let walk = scene.first_walk(list, &ray, 50.0).unwrap();
+        assert_eq!(
+            scene.first_in(&view, sector_of(1.0, 0.0), &ray, 50.0),
+            Some(walk)
+        );
+        assert!((walk.0 - 9.8).abs() < 1e-5 && walk.1 < 2, "{walk:?}");
+        // Without the copy the flat test decides, and the bound cuts it off.
+        let scene = Scene::new(vec![wall(10.0, 1), wall(10.5, 3)], vec![[0, 1], [1, 2]]);
+        let view = scene.view([0.0, 0.0, 1.0], 50.0);
+        let list = &view.sectors[sector_of(1.0, 0.0)];
+        let Flat::Hit(t, 0) = scene.first_flat(list, &ray, 50.0, true) else {
+            panic!("the nearer wall")
+        };
+        assert!((t - 9.8).abs() < 1e-5);
+        assert_eq!(scene.first_flat(list, &ray, 9.0, true), Flat::Miss);
+        assert_eq!(scene.first_walk(list, &ray, 9.0), None);
     }
 
     #[test]
