@@ -183,7 +183,7 @@ impl Sensor {
                     range += cfg.range_noise_std * g_range;
                     let rho = f64::from(h.reflectivity);
                     let strength = rho * cos_inc / (range * range).max(1e-6);
-                    let p_detect = (1.0 - cfg.dropout_probability) * (1.0 - (-strength / s0).exp());
+                    let p_detect = (1.0 - cfg.dropout_probability) * detect_factor(strength / s0);
                     if range < cfg.min_range || range > cfg.max_range || u[2] >= p_detect {
                         slot.kind = DROPPED;
                         continue;
@@ -204,25 +204,25 @@ impl Sensor {
                     };
                 }
             });
-        let n = out.iter().filter(|o| o.kind == POINT).count();
+        // Compaction in blocks of columns, in parallel; the blocks are joined in order.
+        let blocks: Vec<Compacted> = out
+            .par_chunks(COMPACT_COLUMNS * self.num_beams)
+            .map(|block| Compacted::of(block, self.num_beams))
+            .collect();
+        let n = blocks.iter().map(|b| b.positions.len()).sum();
         let mut positions = Vec::with_capacity(n);
         let mut intensity = Vec::with_capacity(n);
         let mut ring = Vec::with_capacity(n);
         let mut labels = Vec::with_capacity(n);
         let (mut num_ego, mut num_misses, mut num_dropouts) = (0, 0, 0);
-        for (k, o) in out.iter().enumerate() {
-            match o.kind {
-                POINT => {
-                    positions.push(o.point);
-                    intensity.push(o.intensity);
-                    ring.push((k % self.num_beams) as u16);
-                    labels.push(o.label);
-                }
-                EGO => num_ego += 1,
-                MISS => num_misses += 1,
-                DROPPED => num_dropouts += 1,
-                _ => unreachable!("every ray slot is written"),
-            }
+        for b in &blocks {
+            positions.extend_from_slice(&b.positions);
+            intensity.extend_from_slice(&b.intensity);
+            ring.extend_from_slice(&b.ring);
+            labels.extend_from_slice(&b.labels);
+            num_ego += b.num_ego;
+            num_misses += b.num_misses;
+            num_dropouts += b.num_dropouts;
         }
         let mut cloud = PointCloud::new(positions);
         cloud
@@ -238,6 +238,51 @@ impl Sensor {
             num_dropouts,
         }
     }
+}
+
+/// Columns per block of the parallel compaction of a scan's ray slots.
+const COMPACT_COLUMNS: usize = 64;
+
+/// The points of a block of whole columns of ray slots, in slot order, and its counts.
+#[derive(Debug, Default)]
+struct Compacted {
+    positions: Vec<[f32; 3]>,
+    intensity: Vec<f32>,
+    ring: Vec<u16>,
+    labels: Vec<u32>,
+    num_ego: usize,
+    num_misses: usize,
+    num_dropouts: usize,
+}
+
+impl Compacted {
+    fn of(slots: &[RayOut], num_beams: usize) -> Compacted {
+        let mut c = Compacted::default();
+        for (k, o) in slots.iter().enumerate() {
+            match o.kind {
+                POINT => {
+                    c.positions.push(o.point);
+                    c.intensity.push(o.intensity);
+                    // Blocks hold whole columns, so the slot's ring is its offset mod beams.
+                    c.ring.push((k % num_beams) as u16);
+                    c.labels.push(o.label);
+                }
+                EGO => c.num_ego += 1,
+                MISS => c.num_misses += 1,
+                DROPPED => c.num_dropouts += 1,
+                _ => unreachable!("every ray slot is written"),
+            }
+        }
+        c
+    }
+}
+
+/// `1 − exp(−x)` for `x ≥ 0`, the detection model's saturation, as computed in `f64`: beyond
+/// `x = 38`, `exp(−x) < 2⁻⁵⁴` and the difference rounds to exactly 1, so the exponential is
+/// skipped there (most returns from near, bright surfaces).
+#[inline]
+fn detect_factor(x: f64) -> f64 {
+    if x > 38.0 { 1.0 } else { 1.0 - (-x).exp() }
 }
 
 /// Whether the ray from the origin along `d` meets the box `lo`–`hi` within `max_t`.
@@ -291,6 +336,22 @@ mod tests {
         assert!((0..360).all(|c| !s.ego[c * 64]));
         let v = direction(0.0, std::f64::consts::FRAC_PI_2);
         assert!((v.y - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn detect_factor_equals_the_formula() {
+        let mut x = 0.0f64;
+        while x < 60.0 {
+            assert_eq!(
+                detect_factor(x).to_bits(),
+                (1.0 - (-x).exp()).to_bits(),
+                "{x}"
+            );
+            x += 0.001_37;
+        }
+        for x in [38.0, 38.000_001, 1e3, 1e300, f64::INFINITY] {
+            assert_eq!(detect_factor(x), 1.0 - (-x).exp(), "{x}");
+        }
     }
 
     #[test]

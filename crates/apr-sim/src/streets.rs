@@ -284,8 +284,8 @@ impl RoadMap {
 
     /// The cell holding `(x, y)` (a far cell outside the map).
     pub(crate) fn get(&self, x: f64, y: f64) -> RoadCell {
-        let i = ((x - self.x0) / self.res).floor();
-        let j = ((y - self.y0) / self.res).floor();
+        let i = floor((x - self.x0) / self.res);
+        let j = floor((y - self.y0) / self.res);
         if i < 0.0 || j < 0.0 || i >= self.nx as f64 || j >= self.ny as f64 {
             return FAR;
         }
@@ -293,10 +293,53 @@ impl RoadMap {
     }
 }
 
+/// `v.floor()`, without the libm call the baseline x86-64 target makes of it (no SSE4.1
+/// rounding instruction): the same value for every `v`, `-0.0` aside (which maps to `0.0`;
+/// the raster lookup treats both alike).
+#[inline]
+fn floor(v: f64) -> f64 {
+    // Below 2^52 in magnitude the truncating conversion is exact.
+    if v.abs() < 4.0e15 {
+        let t = v as i64 as f64;
+        if t > v { t - 1.0 } else { t }
+    } else {
+        v.floor()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    #[test]
+    fn fast_floor_is_floor() {
+        for v in [
+            0.0,
+            0.3,
+            1.0,
+            1.5,
+            -0.3,
+            -1.0,
+            -1.5,
+            -2.0,
+            7.999_999_999,
+            -7.000_000_001,
+            4.2e15,
+            -4.2e15,
+            1e300,
+            -1e300,
+        ] {
+            assert_eq!(floor(v), v.floor(), "{v}");
+        }
+        assert!(floor(f64::NAN).is_nan());
+        assert_eq!(floor(f64::NEG_INFINITY), f64::NEG_INFINITY);
+        let mut x = -1000.0f64;
+        while x < 1000.0 {
+            assert_eq!(floor(x), x.floor(), "{x}");
+            x += 0.123_456_7;
+        }
+    }
 
     #[test]
     fn network_is_connected_and_keeps_two_streets_per_junction() {

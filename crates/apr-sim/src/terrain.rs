@@ -11,6 +11,8 @@
 //! height (or leaves that neighbourhood). This replaces parry's `HeightField` (Y-up, and tests
 //! two triangles in every cell the ray crosses), which would dominate the scan time.
 
+use rayon::prelude::*;
+
 use crate::sectors::{SECTORS, for_each_sector, sector_span};
 
 /// Cells per tile side of the coarse level.
@@ -107,7 +109,6 @@ impl Terrain {
     /// The horizon of `origin` up to `range` [m] of horizontal distance.
     pub(crate) fn horizon(&self, origin: [f32; 3], range: f32) -> Horizon {
         let num_bands = (range / BAND).ceil() as usize + 1;
-        let mut max = vec![f32::NEG_INFINITY; SECTORS * num_bands];
         let reach = range + self.cell;
         let to_i = |v: f32, v0: f32, n: usize| (((v - v0) / self.cell).max(0.0) as usize).min(n);
         let i0 = to_i(origin[0] - reach, self.x0, self.nx);
@@ -115,7 +116,9 @@ impl Terrain {
         let j0 = to_i(origin[1] - reach, self.y0, self.ny);
         let j1 = to_i(origin[1] + reach, self.y0, self.ny);
         let half_diag = self.cell * std::f32::consts::FRAC_1_SQRT_2;
-        for j in j0..j1 {
+        // Rows in parallel, each worker into its own table, merged by `max`: exact and
+        // order-independent, so the horizon does not depend on the threads.
+        let row = |mut max: Vec<f32>, j: usize| {
             for i in i0..i1 {
                 let cx = self.x0 + (i as f32 + 0.5) * self.cell - origin[0];
                 let cy = self.y0 + (j as f32 + 0.5) * self.cell - origin[1];
@@ -133,7 +136,19 @@ impl Terrain {
                     }
                 });
             }
-        }
+            max
+        };
+        let empty = || vec![f32::NEG_INFINITY; SECTORS * num_bands];
+        let max = (j0..j1)
+            .into_par_iter()
+            .with_min_len(16)
+            .fold(empty, row)
+            .reduce(empty, |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x = x.max(y);
+                }
+                a
+            });
         Horizon {
             origin,
             num_bands,

@@ -618,19 +618,28 @@ impl Scene {
             })
             .collect();
         candidates.sort_unstable();
-        for p in candidates {
-            let bb = &self.prim_aabbs[p as usize];
-            let (x0, x1) = (bb.mins.x - o.x, bb.maxs.x - o.x);
-            let (y0, y1) = (bb.mins.y - o.y, bb.maxs.y - o.y);
-            // Nearest point of the footprint: beyond range, the primitive cannot be hit.
-            let nx = 0f32.clamp(x0, x1);
-            let ny = 0f32.clamp(y0, y1);
-            if nx * nx + ny * ny > range * range {
-                continue;
+        // Spans in parallel, listed in primitive order.
+        let spans: Vec<Option<Option<(i64, i64)>>> = candidates
+            .par_iter()
+            .with_min_len(256)
+            .map(|&p| {
+                let bb = &self.prim_aabbs[p as usize];
+                let (x0, x1) = (bb.mins.x - o.x, bb.maxs.x - o.x);
+                let (y0, y1) = (bb.mins.y - o.y, bb.maxs.y - o.y);
+                // Nearest point of the footprint: beyond range, the primitive cannot be hit.
+                let nx = 0f32.clamp(x0, x1);
+                let ny = 0f32.clamp(y0, y1);
+                if nx * nx + ny * ny > range * range {
+                    return None;
+                }
+                let radius = 0.5 * (x1 - x0).hypot(y1 - y0);
+                Some(sector_span(0.5 * (x0 + x1), 0.5 * (y0 + y1), radius))
+            })
+            .collect();
+        for (&p, span) in candidates.iter().zip(spans) {
+            if let Some(span) = span {
+                for_each_sector(span, |k| per_sector[k].push(p));
             }
-            let radius = 0.5 * (x1 - x0).hypot(y1 - y0);
-            let span = sector_span(0.5 * (x0 + x1), 0.5 * (y0 + y1), radius);
-            for_each_sector(span, |k| per_sector[k].push(p));
         }
         let sectors = per_sector
             .into_par_iter()
