@@ -34,7 +34,7 @@
 //! A seed gives byte-identical files for any number of threads: generation is serial from
 //! ChaCha8 streams derived from the seed; rays run in parallel but each ray's noise comes from
 //! its own window of a counter-based ChaCha8 stream keyed by (seed, frame, ray) and its result
-//! goes to its own slot; there are no parallel reductions. Across machines the same holds for
+//! goes to its own slot; the only parallel reduction is the horizon's `max`, which is exact in any order. Across machines the same holds for
 //! the same target and libm (the trajectory and ray tables use `sin`/`cos`/`atan2`).
 //!
 //! # KITTI odometry layout ([`output::write_kitti_sequence`], `apr synth --sensor hdl64`)
