@@ -1,5 +1,5 @@
 //! End to end: `apr demo --quick --random-init` on a fresh folder simulates, distils,
-//! evaluates FPFH, the two shipped encoders and the untrained encoder, and writes tables that
+//! evaluates FPFH, the three shipped encoders and the untrained encoder, and writes tables that
 //! read back consistently with plausible values.
 //!
 //! This test lives in apr-cli (not in a separate workspace package) because only a package's
@@ -64,10 +64,13 @@ fn demo_quick_writes_consistent_plausible_tables() {
     let report =
         EvalReport::from_json(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     let methods: Vec<&str> = report.methods.iter().map(|m| m.method.as_str()).collect();
-    assert_eq!(methods, ["FPFH", "FCGF", "FCGF+APR(a)", "FCGF untrained"]);
+    assert_eq!(
+        methods,
+        ["FPFH", "FCGF", "FCGF+APR(a)", "FCGF+APR(s)", "FCGF untrained"]
+    );
     let pairs = apr_data::PairList::read(&out.join("pairs.csv")).unwrap();
     assert_eq!(pairs.pairs.len(), 5, "one pair per bin");
-    assert_eq!(report.records.len(), 5 * 4);
+    assert_eq!(report.records.len(), 5 * 5);
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(
         parse_records_csv(&csv, "results.csv").unwrap(),
@@ -127,7 +130,7 @@ fn demo_quick_writes_consistent_plausible_tables() {
         v.iter().sum::<f64>() / v.len() as f64
     };
     let floor_inliers = inliers("FCGF untrained");
-    for name in ["FCGF", "FCGF+APR(a)"] {
+    for name in ["FCGF", "FCGF+APR(a)", "FCGF+APR(s)"] {
         assert!(
             inliers(name) > 1.5 * floor_inliers,
             "{name}: true-inlier ratio {} vs untrained {floor_inliers}\n{stdout}",
@@ -144,10 +147,11 @@ fn demo_quick_writes_consistent_plausible_tables() {
     };
     let floor = ok("FCGF untrained");
     assert!(
-        ok("FCGF") + ok("FCGF+APR(a)") > 2 * floor,
-        "trained encoders register {} + {} pairs, the untrained one {floor}\n{stdout}",
+        ok("FCGF") + ok("FCGF+APR(a)") + ok("FCGF+APR(s)") > 3 * floor,
+        "trained encoders register {} + {} + {} pairs, the untrained one {floor}\n{stdout}",
         ok("FCGF"),
-        ok("FCGF+APR(a)")
+        ok("FCGF+APR(a)"),
+        ok("FCGF+APR(s)")
     );
 
     // report.md's tables say what the JSON says.

@@ -19,16 +19,18 @@
 //! 3. Simulates only the frames those pairs use and writes them in the KITTI layout under
 //!    `OUT/data` (byte-identical to the full sequence's scans), and the list as
 //!    `OUT/pairs.csv`.
-//! 4. Evaluates FPFH, FCGF (`models/fcgf-synth.safetensors`) and FCGF+APR(a)
-//!    (`models/fcgf-apr-a-synth.safetensors`) exactly as `apr eval` does, with the reference's
+//! 4. Evaluates FPFH, FCGF (`models/fcgf-synth.safetensors`), FCGF+APR(a)
+//!    (`models/fcgf-apr-a-synth.safetensors`) and FCGF+APR(s)
+//!    (`models/fcgf-apr-s-synth.safetensors`) exactly as `apr eval` does, with the reference's
 //!    RANSAC budget of 4 000 000 hypotheses (`--quick`: 1 000 000; `--ransac-iterations`
 //!    sets another), and writes `OUT/report.md`, `OUT/results.csv`, `OUT/report.json`,
 //!    `OUT/rr_vs_distance.png` and `OUT/bev/`. Most hypotheses fail the EdgeLength checker
 //!    before any fit, so the budget costs about 1.5 s per pair on 2 cores (release build).
 //! 5. Prints Table 3 (RR per distance bin, normal criterion) and Table 1.
 //!
-//! The models are encoder checkpoints written by `apr train` from `configs/fcgf-synth.toml`
-//! and `configs/fcgf-apr-a-synth.toml`; `--models DIR` looks for them elsewhere.
+//! The models are encoder checkpoints written by `apr train` from `configs/fcgf-synth.toml`,
+//! `configs/fcgf-apr-a-synth.toml` and `configs/fcgf-apr-s-synth.toml`; `--models DIR` looks
+//! for them elsewhere.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -49,12 +51,17 @@ use super::eval::{
 /// Frames of the demo's sequence: as the training data (`apr synth --frames 300`).
 pub const FRAMES: usize = 300;
 /// The shipped encoders, relative to `--models`: (method name, file, config that trained it).
-pub const MODELS: [(&str, &str, &str); 2] = [
+pub const MODELS: [(&str, &str, &str); 3] = [
     ("FCGF", "fcgf-synth.safetensors", "configs/fcgf-synth.toml"),
     (
         "FCGF+APR(a)",
         "fcgf-apr-a-synth.safetensors",
         "configs/fcgf-apr-a-synth.toml",
+    ),
+    (
+        "FCGF+APR(s)",
+        "fcgf-apr-s-synth.safetensors",
+        "configs/fcgf-apr-s-synth.toml",
     ),
 ];
 /// The distance bins [m].
