@@ -347,7 +347,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     print_tables(&report);
     println!(
         "\nevaluated in {eval_s:.0} s, {:.0} s in all. Written under {}:\n  \
-         {}  (Table 1, Table 3, failures)\n  {}  (one row per pair and method)\n  {}\n  {}  \
+         {}  (Table 1, Table 3, failures, time per stage)\n  {}  (one row per pair and method)\n  {}\n  {}  \
          (RR against distance)\n  {}  ({} bird's-eye views: best and worst pair per method)\n  \
          {}  (the simulated frames)\n  {}",
         started.elapsed().as_secs_f64(),
