@@ -66,7 +66,13 @@ fn demo_quick_writes_consistent_plausible_tables() {
     let methods: Vec<&str> = report.methods.iter().map(|m| m.method.as_str()).collect();
     assert_eq!(
         methods,
-        ["FPFH", "FCGF", "FCGF+APR(a)", "FCGF+APR(s)", "FCGF untrained"]
+        [
+            "FPFH",
+            "FCGF",
+            "FCGF+APR(a)",
+            "FCGF+APR(s)",
+            "FCGF untrained"
+        ]
     );
     let pairs = apr_data::PairList::read(&out.join("pairs.csv")).unwrap();
     assert_eq!(pairs.pairs.len(), 5, "one pair per bin");
