@@ -500,6 +500,11 @@ const FAR_AWAY: f32 = 1e30;
 /// components up to 1 + 1e-6 and the rounding of the product.
 const GAP_SHRINK: f32 = 0.99999;
 
+/// Margin past the best hit at which the flat test of a ray from the view's origin stops
+/// looking at farther chunks ([`Scene::first_flat`]) [m]: far more than the rounding of box
+/// and primitive casts at town coordinates (below a millimetre).
+const STOP_MARGIN: f32 = 0.05;
+
 /// [`LANES`] primitive boxes as structure-of-arrays, for testing a ray against all of them
 /// at once.
 #[derive(Debug, Clone, Copy)]
@@ -710,15 +715,25 @@ impl Scene {
     ///   below the bound then; afterwards nothing at `m₂ > m` or beyond replaces it.
     ///
     /// With no hit before `bound` the walk finds none either. Otherwise (a tie): undecided.
+    ///
+    /// A ray from the origin stops at the first chunk whose gap reaches
+    /// `max(m, s_q) + STOP_MARGIN` for the current best: every box of that chunk and the later
+    /// ones lies at least that gap away horizontally, so every hit of their primitives lies
+    /// beyond `max(m, s_q)` (the margin covers the rounding of casts and boxes, a few ULPs of
+    /// the coordinates). Such hits can only raise `m₂` above what the flat test saw, and
+    /// `m₂ > max(m, s_q)` already decides nothing differently: neither the hit nor the
+    /// verdict changes.
     fn first_flat(&self, list: &SectorList, ray: &Ray, bound: f32, from_origin: bool) -> Flat {
         let inv = inverse_direction(ray.dir);
         let o = [ray.origin.x, ray.origin.y, ray.origin.z];
         // (m, q, s_q) and m₂.
         let mut best: Option<(f32, u32, f32)> = None;
         let mut second = f32::INFINITY;
+        // Where a ray from the origin may stop looking (see the doc comment).
+        let mut stop = bound;
         for (c, chunk) in list.chunks.iter().enumerate() {
             // Chunks come by increasing gap (see `SectorList`).
-            if from_origin && chunk.gap >= bound {
+            if from_origin && chunk.gap >= stop {
                 break;
             }
             let mut entry = [f32::NEG_INFINITY; LANES];
@@ -755,6 +770,7 @@ impl Scene {
                             second = second.min(m);
                         }
                         best = Some((t, p, entry[l]));
+                        stop = bound.min(t.max(entry[l]) + STOP_MARGIN);
                     }
                 }
             }
