@@ -62,21 +62,6 @@ pub struct Sensor {
     ego: Vec<bool>,
 }
 
-/// The result of one ray, before compaction.
-#[derive(Debug, Clone, Copy, Default)]
-struct RayOut {
-    /// 0 until the ray is processed, then one of `POINT`, `EGO`, `MISS`, `DROPPED`.
-    kind: u8,
-    point: [f32; 3],
-    intensity: f32,
-    label: u32,
-}
-
-const POINT: u8 = 1;
-const EGO: u8 = 2;
-const MISS: u8 = 3;
-const DROPPED: u8 = 4;
-
 impl Sensor {
     /// Precomputes the ray table of `cfg` (validated).
     pub fn new(cfg: &SensorConfig) -> crate::Result<Sensor> {
@@ -142,72 +127,75 @@ impl Sensor {
         let max_range = cfg.max_range as f32;
         let s0 = 0.1 / (cfg.dark_target_range * cfg.dark_target_range);
         let view = world.view(origin, max_range);
-        let mut out = vec![RayOut::default(); self.dirs.len()];
-        out.par_chunks_mut(self.num_beams)
+        // Blocks of whole columns in parallel, each casting its rays and keeping its points
+        // in ray order; the blocks are joined in order.
+        let nb = self.num_beams;
+        let blocks: Vec<Compacted> = self
+            .dirs
+            .par_chunks(BLOCK_COLUMNS * nb)
             .enumerate()
-            .for_each(|(col, slots)| {
-                let first = col * self.num_beams;
-                let mut rng = noise.for_ray(first as u64);
-                for (b, slot) in slots.iter_mut().enumerate() {
-                    let ray = first + b;
-                    // Always consume the ray's draws, so windows stay aligned.
-                    let u = ray_uniforms(&mut rng);
-                    if self.ego[ray] {
-                        slot.kind = EGO;
-                        continue;
-                    }
-                    let ds = self.dirs[ray];
-                    let dw = [0, 1, 2].map(|i| r[i][0] * ds[0] + r[i][1] * ds[1] + r[i][2] * ds[2]);
-                    let mut panes = Panes::new([u[4], u[5]], world.window_transmission());
-                    let mut hit = world.cast_in(&view, origin, dw, max_range, &mut panes);
-                    if let Some(dynamic) = dynamic {
-                        let bound = hit.map_or(max_range, |h| h.distance);
-                        if let Some(h) = dynamic.cast(origin, dw, bound, &mut panes) {
-                            hit = Some(h);
+            .map(|(block, dirs)| {
+                let mut c = Compacted::with_capacity(dirs.len());
+                for (k, column) in dirs.chunks(nb).enumerate() {
+                    let first = (block * BLOCK_COLUMNS + k) * nb;
+                    let mut rng = noise.for_ray(first as u64);
+                    for (b, &ds) in column.iter().enumerate() {
+                        let ray = first + b;
+                        // Always consume the ray's draws, so windows stay aligned.
+                        let u = ray_uniforms(&mut rng);
+                        if self.ego[ray] {
+                            c.num_ego += 1;
+                            continue;
                         }
+                        let dw =
+                            [0, 1, 2].map(|i| r[i][0] * ds[0] + r[i][1] * ds[1] + r[i][2] * ds[2]);
+                        let mut panes = Panes::new([u[4], u[5]], world.window_transmission());
+                        let mut hit = world.cast_in(&view, origin, dw, max_range, &mut panes);
+                        if let Some(dynamic) = dynamic {
+                            let bound = hit.map_or(max_range, |h| h.distance);
+                            if let Some(h) = dynamic.cast(origin, dw, bound, &mut panes) {
+                                hit = Some(h);
+                            }
+                        }
+                        let Some(h) = hit else {
+                            c.num_misses += 1;
+                            continue;
+                        };
+                        let cos_inc = f64::from(
+                            (h.normal[0] * dw[0] + h.normal[1] * dw[1] + h.normal[2] * dw[2]).abs(),
+                        )
+                        .min(1.0);
+                        let mut range = f64::from(h.distance);
+                        if h.class.is_porous() {
+                            let mean = cfg.vegetation_penetration;
+                            range += (-mean * (1.0 - u[3]).ln()).min(3.0 * mean);
+                        }
+                        let (g_range, g_int) = box_muller(1.0 - u[0], u[1]);
+                        range += cfg.range_noise_std * g_range;
+                        let rho = f64::from(h.reflectivity);
+                        let strength = rho * cos_inc / (range * range).max(1e-6);
+                        let p_detect =
+                            (1.0 - cfg.dropout_probability) * detect_factor(strength / s0);
+                        if range < cfg.min_range || range > cfg.max_range || u[2] >= p_detect {
+                            c.num_dropouts += 1;
+                            continue;
+                        }
+                        let mut intensity =
+                            (rho * (0.5 + 0.5 * cos_inc) * (1.0 + cfg.intensity_noise_std * g_int))
+                                .clamp(0.0, 1.0)
+                                * cfg.intensity_scale;
+                        if cfg.intensity_scale > 1.0 {
+                            intensity = intensity.round();
+                        }
+                        let rf = range as f32;
+                        c.positions.push([ds[0] * rf, ds[1] * rf, ds[2] * rf]);
+                        c.intensity.push(intensity as f32);
+                        c.ring.push(b as u16);
+                        c.labels.push(pack_label(h.class, h.instance));
                     }
-                    let Some(h) = hit else {
-                        slot.kind = MISS;
-                        continue;
-                    };
-                    let cos_inc = f64::from(
-                        (h.normal[0] * dw[0] + h.normal[1] * dw[1] + h.normal[2] * dw[2]).abs(),
-                    )
-                    .min(1.0);
-                    let mut range = f64::from(h.distance);
-                    if h.class.is_porous() {
-                        let mean = cfg.vegetation_penetration;
-                        range += (-mean * (1.0 - u[3]).ln()).min(3.0 * mean);
-                    }
-                    let (g_range, g_int) = box_muller(1.0 - u[0], u[1]);
-                    range += cfg.range_noise_std * g_range;
-                    let rho = f64::from(h.reflectivity);
-                    let strength = rho * cos_inc / (range * range).max(1e-6);
-                    let p_detect = (1.0 - cfg.dropout_probability) * detect_factor(strength / s0);
-                    if range < cfg.min_range || range > cfg.max_range || u[2] >= p_detect {
-                        slot.kind = DROPPED;
-                        continue;
-                    }
-                    let mut intensity =
-                        (rho * (0.5 + 0.5 * cos_inc) * (1.0 + cfg.intensity_noise_std * g_int))
-                            .clamp(0.0, 1.0)
-                            * cfg.intensity_scale;
-                    if cfg.intensity_scale > 1.0 {
-                        intensity = intensity.round();
-                    }
-                    let rf = range as f32;
-                    *slot = RayOut {
-                        kind: POINT,
-                        point: [ds[0] * rf, ds[1] * rf, ds[2] * rf],
-                        intensity: intensity as f32,
-                        label: pack_label(h.class, h.instance),
-                    };
                 }
-            });
-        // Compaction in blocks of columns, in parallel; the blocks are joined in order.
-        let blocks: Vec<Compacted> = out
-            .par_chunks(COMPACT_COLUMNS * self.num_beams)
-            .map(|block| Compacted::of(block, self.num_beams))
+                c
+            })
             .collect();
         let n = blocks.iter().map(|b| b.positions.len()).sum();
         let mut positions = Vec::with_capacity(n);
@@ -240,10 +228,11 @@ impl Sensor {
     }
 }
 
-/// Columns per block of the parallel compaction of a scan's ray slots.
-const COMPACT_COLUMNS: usize = 64;
+/// Columns per block of the parallel ray loop: small enough for the blocks to balance over
+/// the threads, large enough that a block's vectors and its rayon task cost little.
+const BLOCK_COLUMNS: usize = 16;
 
-/// The points of a block of whole columns of ray slots, in slot order, and its counts.
+/// The points of a block of whole columns of rays, in ray order, and its counts.
 #[derive(Debug, Default)]
 struct Compacted {
     positions: Vec<[f32; 3]>,
@@ -256,24 +245,14 @@ struct Compacted {
 }
 
 impl Compacted {
-    fn of(slots: &[RayOut], num_beams: usize) -> Compacted {
-        let mut c = Compacted::default();
-        for (k, o) in slots.iter().enumerate() {
-            match o.kind {
-                POINT => {
-                    c.positions.push(o.point);
-                    c.intensity.push(o.intensity);
-                    // Blocks hold whole columns, so the slot's ring is its offset mod beams.
-                    c.ring.push((k % num_beams) as u16);
-                    c.labels.push(o.label);
-                }
-                EGO => c.num_ego += 1,
-                MISS => c.num_misses += 1,
-                DROPPED => c.num_dropouts += 1,
-                _ => unreachable!("every ray slot is written"),
-            }
+    fn with_capacity(rays: usize) -> Compacted {
+        Compacted {
+            positions: Vec::with_capacity(rays),
+            intensity: Vec::with_capacity(rays),
+            ring: Vec::with_capacity(rays),
+            labels: Vec::with_capacity(rays),
+            ..Compacted::default()
         }
-        c
     }
 }
 

@@ -289,12 +289,13 @@ impl World {
     ) -> Option<Hit> {
         let ray = Ray::new(GVec::from(origin), GVec::from(dir));
         let sector = sector_of(dir[0], dir[1]);
+        // The ground's distance and normal; its material is looked up only for the hit that
+        // is returned.
         let ground = |bound: f32| {
-            let hit = self
-                .terrain
-                .cast_seen(&view.horizon, sector, origin, dir, bound);
-            hit.map(|(t, n)| self.ground_hit(origin, dir, t, n))
+            self.terrain
+                .cast_seen(&view.horizon, sector, origin, dir, bound)
         };
+        let material = |(t, n): (f32, [f32; 3])| self.ground_hit(origin, dir, t, n);
         let objects = |bound: f32, panes: &mut Panes| {
             self.scene.trace(
                 |r, b| self.scene.first_in(view, sector, r, b),
@@ -305,12 +306,12 @@ impl World {
         };
         if dir[2] < -STEEP {
             let ground = ground(max_range);
-            let bound = ground.map_or(max_range, |h| h.distance);
-            objects(bound, panes).or(ground)
+            let bound = ground.map_or(max_range, |(t, _)| t);
+            objects(bound, panes).or_else(|| ground.map(material))
         } else {
             let object = objects(max_range, panes);
             let bound = object.map_or(max_range, |h| h.distance);
-            ground(bound).or(object)
+            ground(bound).map(material).or(object)
         }
     }
 
