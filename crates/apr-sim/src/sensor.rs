@@ -198,16 +198,29 @@ impl Sensor {
             })
             .collect();
         let n = blocks.iter().map(|b| b.positions.len()).sum();
-        let mut positions = Vec::with_capacity(n);
-        let mut intensity = Vec::with_capacity(n);
-        let mut ring = Vec::with_capacity(n);
-        let mut labels = Vec::with_capacity(n);
+        // The positions on one side, the attributes on the other.
+        let (positions, (intensity, ring, labels)) = rayon::join(
+            || {
+                let mut positions = Vec::with_capacity(n);
+                for b in &blocks {
+                    positions.extend_from_slice(&b.positions);
+                }
+                positions
+            },
+            || {
+                let mut intensity = Vec::with_capacity(n);
+                let mut ring = Vec::with_capacity(n);
+                let mut labels = Vec::with_capacity(n);
+                for b in &blocks {
+                    intensity.extend_from_slice(&b.intensity);
+                    ring.extend_from_slice(&b.ring);
+                    labels.extend_from_slice(&b.labels);
+                }
+                (intensity, ring, labels)
+            },
+        );
         let (mut num_ego, mut num_misses, mut num_dropouts) = (0, 0, 0);
         for b in &blocks {
-            positions.extend_from_slice(&b.positions);
-            intensity.extend_from_slice(&b.intensity);
-            ring.extend_from_slice(&b.ring);
-            labels.extend_from_slice(&b.labels);
             num_ego += b.num_ego;
             num_misses += b.num_misses;
             num_dropouts += b.num_dropouts;

@@ -273,8 +273,12 @@ impl World {
 
     /// The town as seen from `origin` up to `range` [m], for casting many rays from there.
     pub(crate) fn view(&self, origin: [f32; 3], range: f32) -> View {
-        let mut view = self.scene.view(origin, range);
-        view.horizon = self.terrain.horizon(origin, range);
+        // Independent: the sector lists and the horizon are built side by side.
+        let (mut view, horizon) = rayon::join(
+            || self.scene.view(origin, range),
+            || self.terrain.horizon(origin, range),
+        );
+        view.horizon = horizon;
         view
     }
 
@@ -502,8 +506,9 @@ const FAR_AWAY: f32 = 1e30;
 const GAP_SHRINK: f32 = 0.99999;
 
 /// Margin past the best hit at which the flat test of a ray from the view's origin stops
-/// looking at farther chunks ([`Scene::first_flat`]) [m]: far more than the rounding of box
-/// and primitive casts at town coordinates (below a millimetre).
+/// looking at farther chunks ([`Scene::first_flat`]) [m]: hundreds of times the distance by
+/// which a computed hit point can lie off its primitive's box at town coordinates (about
+/// 1e-4 m within a few kilometres of the origin).
 const STOP_MARGIN: f32 = 0.05;
 
 /// [`LANES`] primitive boxes as structure-of-arrays, for testing a ray against all of them
@@ -719,11 +724,15 @@ impl Scene {
     ///
     /// A ray from the origin stops at the first chunk whose gap reaches
     /// `max(m, s_q) + STOP_MARGIN` for the current best: every box of that chunk and the later
-    /// ones lies at least that gap away horizontally, so every hit of their primitives lies
-    /// beyond `max(m, s_q)` (the margin covers the rounding of casts and boxes, a few ULPs of
-    /// the coordinates). Such hits can only raise `m₂` above what the flat test saw, and
-    /// `m₂ > max(m, s_q)` already decides nothing differently: neither the hit nor the
-    /// verdict changes.
+    /// ones lies at least that gap away horizontally. A primitive's computed hit distance `t`
+    /// puts the point `o + t·d` on its surface up to the rounding of the cast (a slab,
+    /// quadratic or cap solve in the primitive's frame: at grazing incidence `t` itself may be
+    /// off by centimetres, but only along the surface, so the point stays within a few ULPs
+    /// of the town's coordinates, about 1e-4 m, of the primitive), hence of its box; and
+    /// `t ≥` the point's horizontal distance from `o`. So every hit of the skipped primitives
+    /// lies beyond `max(m, s_q)`: it could only have raised `m₂` above a value that already
+    /// exceeds `m` and `s_q`, which changes neither the hit nor the verdict. (Rays that start
+    /// past a window are not from the origin and look at every chunk.)
     fn first_flat(&self, list: &SectorList, ray: &Ray, bound: f32, from_origin: bool) -> Flat {
         let inv = inverse_direction(ray.dir);
         let o = [ray.origin.x, ray.origin.y, ray.origin.z];
