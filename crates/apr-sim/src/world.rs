@@ -273,8 +273,12 @@ impl World {
 
     /// The town as seen from `origin` up to `range` [m], for casting many rays from there.
     pub(crate) fn view(&self, origin: [f32; 3], range: f32) -> View {
-        let mut view = self.scene.view(origin, range);
-        view.horizon = self.terrain.horizon(origin, range);
+        // Independent: the sector lists and the horizon are built side by side.
+        let (mut view, horizon) = rayon::join(
+            || self.scene.view(origin, range),
+            || self.terrain.horizon(origin, range),
+        );
+        view.horizon = horizon;
         view
     }
 
@@ -289,12 +293,13 @@ impl World {
     ) -> Option<Hit> {
         let ray = Ray::new(GVec::from(origin), GVec::from(dir));
         let sector = sector_of(dir[0], dir[1]);
+        // The ground's distance and normal; its material is looked up only for the hit that
+        // is returned.
         let ground = |bound: f32| {
-            let hit = self
-                .terrain
-                .cast_seen(&view.horizon, sector, origin, dir, bound);
-            hit.map(|(t, n)| self.ground_hit(origin, dir, t, n))
+            self.terrain
+                .cast_seen(&view.horizon, sector, origin, dir, bound)
         };
+        let material = |(t, n): (f32, [f32; 3])| self.ground_hit(origin, dir, t, n);
         let objects = |bound: f32, panes: &mut Panes| {
             self.scene.trace(
                 |r, b| self.scene.first_in(view, sector, r, b),
@@ -305,12 +310,12 @@ impl World {
         };
         if dir[2] < -STEEP {
             let ground = ground(max_range);
-            let bound = ground.map_or(max_range, |h| h.distance);
-            objects(bound, panes).or(ground)
+            let bound = ground.map_or(max_range, |(t, _)| t);
+            objects(bound, panes).or_else(|| ground.map(material))
         } else {
             let object = objects(max_range, panes);
             let bound = object.map_or(max_range, |h| h.distance);
-            ground(bound).or(object)
+            ground(bound).map(material).or(object)
         }
     }
 
@@ -499,6 +504,12 @@ const FAR_AWAY: f32 = 1e30;
 /// Factor on the gaps a ray's bound is compared with ([`SectorList`]): it covers direction
 /// components up to 1 + 1e-6 and the rounding of the product.
 const GAP_SHRINK: f32 = 0.99999;
+
+/// Margin past the best hit at which the flat test of a ray from the view's origin stops
+/// looking at farther chunks ([`Scene::first_flat`]) [m]: hundreds of times the distance by
+/// which a computed hit point can lie off its primitive's box at town coordinates (about
+/// 1e-4 m within a few kilometres of the origin).
+const STOP_MARGIN: f32 = 0.05;
 
 /// [`LANES`] primitive boxes as structure-of-arrays, for testing a ray against all of them
 /// at once.
@@ -710,15 +721,29 @@ impl Scene {
     ///   below the bound then; afterwards nothing at `m₂ > m` or beyond replaces it.
     ///
     /// With no hit before `bound` the walk finds none either. Otherwise (a tie): undecided.
+    ///
+    /// A ray from the origin stops at the first chunk whose gap reaches
+    /// `max(m, s_q) + STOP_MARGIN` for the current best: every box of that chunk and the later
+    /// ones lies at least that gap away horizontally. A primitive's computed hit distance `t`
+    /// puts the point `o + t·d` on its surface up to the rounding of the cast (a slab,
+    /// quadratic or cap solve in the primitive's frame: at grazing incidence `t` itself may be
+    /// off by centimetres, but only along the surface, so the point stays within a few ULPs
+    /// of the town's coordinates, about 1e-4 m, of the primitive), hence of its box; and
+    /// `t ≥` the point's horizontal distance from `o`. So every hit of the skipped primitives
+    /// lies beyond `max(m, s_q)`: it could only have raised `m₂` above a value that already
+    /// exceeds `m` and `s_q`, which changes neither the hit nor the verdict. (Rays that start
+    /// past a window are not from the origin and look at every chunk.)
     fn first_flat(&self, list: &SectorList, ray: &Ray, bound: f32, from_origin: bool) -> Flat {
         let inv = inverse_direction(ray.dir);
         let o = [ray.origin.x, ray.origin.y, ray.origin.z];
         // (m, q, s_q) and m₂.
         let mut best: Option<(f32, u32, f32)> = None;
         let mut second = f32::INFINITY;
+        // Where a ray from the origin may stop looking (see the doc comment).
+        let mut stop = bound;
         for (c, chunk) in list.chunks.iter().enumerate() {
             // Chunks come by increasing gap (see `SectorList`).
-            if from_origin && chunk.gap >= bound {
+            if from_origin && chunk.gap >= stop {
                 break;
             }
             let mut entry = [f32::NEG_INFINITY; LANES];
@@ -755,6 +780,7 @@ impl Scene {
                             second = second.min(m);
                         }
                         best = Some((t, p, entry[l]));
+                        stop = bound.min(t.max(entry[l]) + STOP_MARGIN);
                     }
                 }
             }
