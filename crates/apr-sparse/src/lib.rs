@@ -30,6 +30,7 @@
 
 mod error;
 
+pub mod alloc;
 pub mod checkpoint;
 pub mod conv;
 pub mod coords;
