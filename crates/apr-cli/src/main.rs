@@ -57,7 +57,7 @@ enum Command {
     View(cmd::view::Args),
     /// Evaluate trained encoders (and FPFH) on a pair list: RRE/RTE/RR tables, CSV, plots.
     Eval(cmd::eval::Args),
-    /// Simulate, distil and evaluate FPFH, FCGF and FCGF+APR(a) with no dataset (minutes).
+    /// Simulate, distil and evaluate FPFH, FCGF, FCGF+APR(a) and FCGF+APR(s) with no dataset (minutes).
     Demo(cmd::demo::Args),
 }
 
