@@ -60,8 +60,8 @@ pub use matching::{
     nearest_features_both, sample_uniform, sample_weighted,
 };
 pub use metrics::{
-    PoseError, RecallSummary, SuccessCriterion, pose_error, recall, rre_deg, rre_deg_of_matrices,
-    rte_m,
+    PoseError, RecallSummary, SuccessCriterion, median, pose_error, recall, rre_deg,
+    rre_deg_of_matrices, rte_m,
 };
 pub use pipeline::{
     Downsample, FpfhRegistration, FpfhRegistrationConfig, StageTimings, register_fpfh,

@@ -551,15 +551,6 @@ fn open_run(run: &str, runs_dir: &Path) -> anyhow::Result<(String, PathBuf)> {
     Ok((name, path))
 }
 
-fn read_config(path: &Path) -> anyhow::Result<ExperimentConfig> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(ExperimentConfig::from_toml_str(
-        &text,
-        &path.display().to_string(),
-    )?)
-}
-
 /// Prints the two tables to stdout.
 pub fn print_tables(report: &EvalReport) {
     println!(
@@ -649,7 +640,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         learned.push((name, path));
     }
-    let config = args.config.as_deref().map(read_config).transpose()?;
+    let config = args.config.as_deref().map(super::read_config).transpose()?;
     let mut first_config: Option<ExperimentConfig> = None;
     for (name, path) in &learned {
         let enc = load_encoder(path)?;

@@ -63,7 +63,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .config
                 .as_ref()
                 .context("give --config FILE (or --resume RUN)")?;
-            let config = read_config(path)?;
+            let config = super::read_config(path)?;
             let run_dir = args.runs_dir.join(&config.name);
             if run_dir
                 .join("checkpoints")
@@ -86,9 +86,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             } else {
                 args.runs_dir.join(run)
             };
-            let saved = read_config(&run_dir.join("config.toml"))?;
+            let saved = super::read_config(&run_dir.join("config.toml"))?;
             if let Some(path) = &args.config {
-                let given = read_config(path)?;
+                let given = super::read_config(path)?;
                 if given != saved {
                     bail!(
                         "{} differs from the config the run was started with ({}); resume \
@@ -183,15 +183,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
     }
     Ok(())
-}
-
-fn read_config(path: &Path) -> anyhow::Result<ExperimentConfig> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(ExperimentConfig::from_toml_str(
-        &text,
-        &path.display().to_string(),
-    )?)
 }
 
 fn git_revision() -> String {

@@ -12,7 +12,7 @@
 
 use std::fmt::Write as _;
 
-use apr_register::{RecallSummary, SuccessCriterion, recall};
+use apr_register::{RecallSummary, SuccessCriterion, median, recall};
 use serde::{Deserialize, Serialize};
 
 use super::{EvalConfig, PairRecord, PairStatus};
@@ -152,20 +152,6 @@ pub struct EvalReport {
     pub methods: Vec<MethodSummary>,
     /// Every (pair, method) record, pair-major.
     pub records: Vec<PairRecord>,
-}
-
-/// The median of `v` (the mean of the two middle values for an even count), `None` when empty.
-pub fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
 }
 
 fn bin_of(bins: &[[f64; 2]], d: Option<f64>) -> Option<usize> {

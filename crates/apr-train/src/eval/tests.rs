@@ -261,18 +261,10 @@ fn failed_pairs_count_in_every_denominator() {
     };
     assert_eq!(
         m.median_ransac_s,
-        crate::eval::report::median(registered(|r| r.ransac_s))
+        apr_register::median(registered(|r| r.ransac_s))
     );
     assert_eq!(registered(|r| r.matching_s).len(), 3);
     assert_eq!(m.median_icp_s, None);
-}
-
-#[test]
-fn medians_of_odd_even_and_empty_lists() {
-    use crate::eval::report::median;
-    assert_eq!(median(vec![]), None);
-    assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
-    assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), Some(2.5));
 }
 
 #[test]
