@@ -1585,16 +1585,21 @@ mod tests {
         }
     }
 
-    #[test]
-    fn sector_view_finds_the_same_hits_as_the_town_bvh() {
-        let w = World::generate(&small(), 21).unwrap();
-        let s = &w.network.streets[2];
-        let (p, _) = s.line.at(0.4 * s.line.length());
-        let o = [
+    /// A sensor 1.73 m above the ground at `fraction` of street `street`'s length.
+    fn sensor_on_street(w: &World, street: usize, fraction: f64) -> [f32; 3] {
+        let s = &w.network.streets[street];
+        let (p, _) = s.line.at(fraction * s.line.length());
+        [
             p[0] as f32,
             p[1] as f32,
             w.ground_height(p[0], p[1]) as f32 + 1.73,
-        ];
+        ]
+    }
+
+    #[test]
+    fn sector_view_finds_the_same_hits_as_the_town_bvh() {
+        let w = World::generate(&small(), 21).unwrap();
+        let o = sensor_on_street(&w, 2, 0.4);
         let view = w.view(o, 80.0);
         let mut hits = 0;
         for k in 0..6000 {
@@ -1628,13 +1633,7 @@ mod tests {
     fn flat_sector_test_returns_exactly_what_the_sector_bvh_walk_returns() {
         use parry3d::math::Pose as GPose;
         let w = World::generate(&small(), 21).unwrap();
-        let s = &w.network.streets[3];
-        let (p, _) = s.line.at(0.6 * s.line.length());
-        let o = [
-            p[0] as f32,
-            p[1] as f32,
-            w.ground_height(p[0], p[1]) as f32 + 1.73,
-        ];
+        let o = sensor_on_street(&w, 3, 0.6);
         let view = w.scene.view(o, 80.0);
         let (mut decided, mut hits) = (0, 0);
         for k in 0..20000 {
