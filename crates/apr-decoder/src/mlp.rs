@@ -1,9 +1,10 @@
 //! The asymmetric decoder: a per-point MLP over a feature matrix (method-spec §5.6, APR paper
 //! §3 "Asymmetrical Design", `O_i = D_asym(f_i)`).
 
+use apr_sparse::dense::{Activation, linear};
 use apr_sparse::{BatchNorm, BatchNormConfig};
 use candle_core::Tensor;
-use candle_nn::{Init, Module, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
 use crate::config::{AsymmetricConfig, OffsetMode};
 use crate::{Error, Result};
@@ -11,10 +12,12 @@ use crate::{Error, Result};
 /// A dense affine layer `y = x·Wᵀ + b` with PyTorch's `nn.Linear` initialisation: weight and
 /// bias uniform in `±1/√in_features` (Kaiming-uniform with `a = √5`). Through
 /// `apr_sparse::seeded_var_builder` the draw is reproducible. Variables: `weight`
-/// `[out, in]`, `bias` `[out]` (PyTorch's names and layout).
+/// `[out, in]`, `bias` `[out]` (PyTorch's names and layout). The forward is
+/// `apr_sparse::dense::linear`, one fused op with the optional ReLU.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    inner: candle_nn::Linear,
+    weight: Tensor,
+    bias: Tensor,
     in_features: usize,
     out_features: usize,
 }
@@ -37,7 +40,8 @@ impl Linear {
         let weight = vb.get_with_hints((out_features, in_features), "weight", init)?;
         let bias = vb.get_with_hints(out_features, "bias", init)?;
         Ok(Linear {
-            inner: candle_nn::Linear::new(weight, Some(bias)),
+            weight,
+            bias,
             in_features,
             out_features,
         })
@@ -48,9 +52,19 @@ impl Linear {
         in_features * out_features + out_features
     }
 
+    /// `x·Wᵀ + b`.
+    ///
     /// # Shapes
     /// * `x`: `[N, in_features]`; result `[N, out_features]`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, Activation::Identity)
+    }
+
+    /// `act(x·Wᵀ + b)`, fused.
+    ///
+    /// # Shapes
+    /// * `x`: `[N, in_features]`; result `[N, out_features]`
+    pub fn forward_with(&self, x: &Tensor, activation: Activation) -> Result<Tensor> {
         let d = x.dims();
         if d.len() != 2 || d[1] != self.in_features {
             return Err(Error::shape(
@@ -59,7 +73,7 @@ impl Linear {
                 d,
             ));
         }
-        Ok(self.inner.forward(x)?)
+        Ok(linear(x, &self.weight, &self.bias, activation)?)
     }
 
     /// Output width.
@@ -149,13 +163,13 @@ impl MlpDecoder {
         }
         let mut h = x.clone();
         for layer in &self.hidden {
-            h = layer.linear.forward(&h)?.relu()?;
+            h = layer.linear.forward_with(&h, Activation::Relu)?;
             h = layer.norm.forward_features(&h, train)?;
         }
-        let out = self.last.forward(&h)?;
-        Ok(match self.offsets {
-            OffsetMode::NonNegative => out.relu()?,
-            OffsetMode::Signed => out,
-        })
+        let activation = match self.offsets {
+            OffsetMode::NonNegative => Activation::Relu,
+            OffsetMode::Signed => Activation::Identity,
+        };
+        self.last.forward_with(&h, activation)
     }
 }

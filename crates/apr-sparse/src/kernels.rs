@@ -83,10 +83,10 @@ impl Real for f64 {
 
 /// A row-major matrix view `(ptr, row stride, column stride)`.
 #[derive(Clone, Copy)]
-struct View<T> {
-    ptr: *const T,
-    rs: isize,
-    cs: isize,
+pub(crate) struct View<T> {
+    pub(crate) ptr: *const T,
+    pub(crate) rs: isize,
+    pub(crate) cs: isize,
 }
 
 /// `dst[m × n] (+)= lhs[m × k] · rhs[k × n]`, single-threaded.
@@ -94,7 +94,7 @@ struct View<T> {
 /// # Safety
 /// The views must cover the addressed elements; `dst` is row-major with row stride `dst_rs`.
 #[inline]
-unsafe fn gemm_into<T: Element>(
+pub(crate) unsafe fn gemm_into<T: Element>(
     m: usize,
     n: usize,
     k: usize,

@@ -12,7 +12,8 @@
 //!   are fused gather → GEMM → accumulate kernels ([`kernels`]); [`sparse_conv_composed`] is the
 //!   same computation from candle ops, kept as the oracle. [`SparseConv3d`] is the layer.
 //! * [`BatchNorm`] (PyTorch momentum semantics, fused train-mode kernels), [`functional`]
-//!   (ReLU, residual add, L2 normalisation with ε, channel concatenation).
+//!   (ReLU, residual add, L2 normalisation with ε, channel concatenation), [`dense::linear`] (a
+//!   fused `act(x·Wᵀ + b)` for per-point MLPs).
 //! * [`init`]: seeded initialisation through a `VarBuilder` backend; [`checkpoint`]: safetensors
 //!   save/load with stable names.
 //!
@@ -34,6 +35,7 @@ pub mod alloc;
 pub mod checkpoint;
 pub mod conv;
 pub mod coords;
+pub mod dense;
 pub mod functional;
 pub mod init;
 pub mod kernel_map;
@@ -41,6 +43,7 @@ pub mod kernels;
 pub mod manager;
 pub mod norm;
 pub mod pointwise;
+mod simd;
 pub mod tensor;
 
 pub use conv::{

@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use crate::kernels::Real;
 use crate::pointwise::channel_affine;
+use crate::simd::vectorized;
 use crate::tensor::SparseTensor;
 use crate::{Error, Result};
 
@@ -59,9 +60,11 @@ fn column_sums<T: Real>(n: usize, c: usize, f: impl Fn(usize, &mut [f64]) + Sync
         .into_par_iter()
         .map(|chunk| {
             let mut acc = vec![0.0; c];
-            for r in chunk * CHUNK_ROWS..((chunk + 1) * CHUNK_ROWS).min(n) {
-                f(r, &mut acc);
-            }
+            vectorized(|| {
+                for r in chunk * CHUNK_ROWS..((chunk + 1) * CHUNK_ROWS).min(n) {
+                    f(r, &mut acc);
+                }
+            });
             acc
         })
         .collect();
@@ -141,12 +144,14 @@ impl BatchNormTrainOp {
             .enumerate()
             .for_each(|(chunk, out)| {
                 let r0 = chunk * CHUNK_ROWS;
-                for (i, row) in out.chunks_mut(c).enumerate() {
-                    let xr = &x[(r0 + i) * c..(r0 + i + 1) * c];
-                    for j in 0..c {
-                        row[j] = T::from64(xr[j].to64() * scale[j] + shift[j]);
+                let xs = &x[r0 * c..r0 * c + out.len()];
+                vectorized(|| {
+                    for (row, xr) in out.chunks_exact_mut(c).zip(xs.chunks_exact(c)) {
+                        for (((o, &v), &a), &b) in row.iter_mut().zip(xr).zip(&scale).zip(&shift) {
+                            *o = T::from64(v.to64() * a + b);
+                        }
                     }
-                }
+                })
             });
         *self.stats.lock().unwrap_or_else(|e| e.into_inner()) = Some(st);
         Ok(y)
@@ -231,16 +236,19 @@ impl BatchNormBackwardOp {
         let dy = contiguous::<T>(s3, l3, "output gradient")?;
         let st = &self.stats;
         let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
-        let dbeta = column_sums::<T>(n, c, |r, acc| {
-            for (a, &v) in acc.iter_mut().zip(&dy[r * c..(r + 1) * c]) {
-                *a += v.to64();
+        // Σ dy and Σ dy·(x − μ) per channel in one pass (chunk sums of 2C values, in order).
+        let sums = column_sums::<T>(n, 2 * c, |r, acc| {
+            let (ab, ag) = acc.split_at_mut(c);
+            let dyr = &dy[r * c..(r + 1) * c];
+            let xr = &x[r * c..(r + 1) * c];
+            for ((((b, g), &d), &v), &m) in ab.iter_mut().zip(ag).zip(dyr).zip(xr).zip(&st.mean) {
+                let d = d.to64();
+                *b += d;
+                *g += d * (v.to64() - m);
             }
         });
-        let dgamma = column_sums::<T>(n, c, |r, acc| {
-            for j in 0..c {
-                acc[j] += dy[r * c + j].to64() * (x[r * c + j].to64() - st.mean[j]) * inv[j];
-            }
-        });
+        let dbeta = &sums[..c];
+        let dgamma: Vec<f64> = sums[c..].iter().zip(&inv).map(|(s, i)| s * i).collect();
         // ∂L/∂x = γ·inv·(dy − mean(dy) − x̂·mean(dy·x̂)) = k1·dy + k2·x + k3 per channel.
         let nf = n as f64;
         let mut k1 = vec![0.0; c];
@@ -259,13 +267,18 @@ impl BatchNormBackwardOp {
         dx.par_chunks_mut(CHUNK_ROWS * c.max(1))
             .enumerate()
             .for_each(|(chunk, block)| {
-                let r0 = chunk * CHUNK_ROWS;
-                for (i, row) in block.chunks_mut(c).enumerate() {
-                    let r = r0 + i;
-                    for j in 0..c {
-                        row[j] = T::from64(
-                            k1[j] * dy[r * c + j].to64() + k2[j] * x[r * c + j].to64() + k3[j],
-                        );
+                let e0 = chunk * CHUNK_ROWS * c;
+                let dys = &dy[e0..e0 + block.len()];
+                let xs = &x[e0..e0 + block.len()];
+                for ((row, dyr), xr) in block
+                    .chunks_exact_mut(c)
+                    .zip(dys.chunks_exact(c))
+                    .zip(xs.chunks_exact(c))
+                {
+                    for (((((o, &d), &v), &a), &b), &k) in
+                        row.iter_mut().zip(dyr).zip(xr).zip(&k1).zip(&k2).zip(&k3)
+                    {
+                        *o = T::from64(a * d.to64() + b * v.to64() + k);
                     }
                 }
             });
