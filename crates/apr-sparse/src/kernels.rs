@@ -22,6 +22,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use crate::kernel_map::KernelMap;
+use crate::simd::vectorized;
 
 /// Pairs per weight-gradient task.
 pub const WGRAD_CHUNK: usize = 4096;
@@ -184,95 +185,100 @@ pub fn conv_forward<T: Element>(
     y.par_chunks_mut(rows * c_out)
         .enumerate()
         .for_each(|(b, block)| {
-            let x_ptr = x_addr as *const T;
-            let w_ptr = w_addr as *const T;
-            let o0 = b * rows;
-            let mut gbuf: Vec<T> = Vec::new();
-            let mut tbuf: Vec<T> = Vec::new();
-            for k in 0..num_k {
-                let (s, e) = map.segment(k, b);
-                if s == e {
-                    continue;
-                }
-                let m = e - s;
-                let ins = &in_rows[s..e];
-                let outs = &out_rows[s..e];
-                if c_in.min(c_out) <= DIRECT_CHANNELS {
-                    // Too narrow for a GEMM to pay off: multiply-add pair by pair.
-                    let wk = &w[k * c_in * c_out..(k + 1) * c_in * c_out];
-                    for (&i, &o) in ins.iter().zip(outs) {
-                        let xr = &x[i as usize * c_in..(i as usize + 1) * c_in];
-                        let dst = &mut block[(o as usize - o0) * c_out..][..c_out];
-                        if weight_transposed {
-                            // W_k(r, c) = wk[c·c_in + r]: a dot product per output channel.
-                            for (c, d) in dst.iter_mut().enumerate() {
-                                let mut acc = T::default();
-                                for (&xv, &wv) in xr.iter().zip(&wk[c * c_in..(c + 1) * c_in]) {
-                                    acc += xv * wv;
+            vectorized(|| {
+                let x_ptr = x_addr as *const T;
+                let w_ptr = w_addr as *const T;
+                let o0 = b * rows;
+                let mut gbuf: Vec<T> = Vec::new();
+                let mut tbuf: Vec<T> = Vec::new();
+                for k in 0..num_k {
+                    let (s, e) = map.segment(k, b);
+                    if s == e {
+                        continue;
+                    }
+                    let m = e - s;
+                    let ins = &in_rows[s..e];
+                    let outs = &out_rows[s..e];
+                    if c_in.min(c_out) <= DIRECT_CHANNELS {
+                        // Too narrow for a GEMM to pay off: multiply-add pair by pair.
+                        let wk = &w[k * c_in * c_out..(k + 1) * c_in * c_out];
+                        for (&i, &o) in ins.iter().zip(outs) {
+                            let xr = &x[i as usize * c_in..(i as usize + 1) * c_in];
+                            let dst = &mut block[(o as usize - o0) * c_out..][..c_out];
+                            if weight_transposed {
+                                // W_k(r, c) = wk[c·c_in + r]: a dot product per output channel.
+                                for (c, d) in dst.iter_mut().enumerate() {
+                                    let mut acc = T::default();
+                                    for (&xv, &wv) in xr.iter().zip(&wk[c * c_in..(c + 1) * c_in]) {
+                                        acc += xv * wv;
+                                    }
+                                    *d += acc;
                                 }
-                                *d += acc;
-                            }
-                        } else {
-                            for (r, &xv) in xr.iter().enumerate() {
-                                for (d, &wv) in dst.iter_mut().zip(&wk[r * c_out..(r + 1) * c_out])
-                                {
-                                    *d += xv * wv;
+                            } else {
+                                for (r, &xv) in xr.iter().enumerate() {
+                                    for (d, &wv) in
+                                        dst.iter_mut().zip(&wk[r * c_out..(r + 1) * c_out])
+                                    {
+                                        *d += xv * wv;
+                                    }
                                 }
                             }
                         }
+                        continue;
                     }
-                    continue;
-                }
-                let lhs = if consecutive(ins) {
-                    View {
-                        // SAFETY: ins[0] + m - 1 < num_in, checked when the map was built.
-                        ptr: unsafe { x_ptr.add(ins[0] as usize * c_in) },
-                        rs: c_in as isize,
-                        cs: 1,
-                    }
-                } else {
-                    gather(x, c_in, ins, &mut gbuf);
-                    View {
-                        ptr: gbuf.as_ptr(),
-                        rs: c_in as isize,
-                        cs: 1,
-                    }
-                };
-                let rhs = View {
-                    // SAFETY: k < K, the weight slice holds K·c_in·c_out elements.
-                    ptr: unsafe { w_ptr.add(k * c_in * c_out) },
-                    rs: w_rs,
-                    cs: w_cs,
-                };
-                if outs[m - 1] - outs[0] == (m - 1) as u32 {
-                    // Consecutive outputs: accumulate straight into the block.
-                    let first = outs[0] as usize - o0;
-                    // SAFETY: rows first..first+m lie in this block (segment of block b).
-                    unsafe {
-                        gemm_into(
-                            m,
-                            c_out,
-                            c_in,
-                            block.as_mut_ptr().add(first * c_out),
-                            c_out,
-                            true,
-                            lhs,
-                            rhs,
-                        )
+                    let lhs = if consecutive(ins) {
+                        View {
+                            // SAFETY: ins[0] + m - 1 < num_in, checked when the map was built.
+                            ptr: unsafe { x_ptr.add(ins[0] as usize * c_in) },
+                            rs: c_in as isize,
+                            cs: 1,
+                        }
+                    } else {
+                        gather(x, c_in, ins, &mut gbuf);
+                        View {
+                            ptr: gbuf.as_ptr(),
+                            rs: c_in as isize,
+                            cs: 1,
+                        }
                     };
-                } else {
-                    tbuf.clear();
-                    tbuf.resize(m * c_out, T::default());
-                    // SAFETY: tbuf holds m·c_out elements.
-                    unsafe { gemm_into(m, c_out, c_in, tbuf.as_mut_ptr(), c_out, false, lhs, rhs) };
-                    for (j, &o) in outs.iter().enumerate() {
-                        let dst = &mut block[(o as usize - o0) * c_out..][..c_out];
-                        for (d, &t) in dst.iter_mut().zip(&tbuf[j * c_out..(j + 1) * c_out]) {
-                            *d += t;
+                    let rhs = View {
+                        // SAFETY: k < K, the weight slice holds K·c_in·c_out elements.
+                        ptr: unsafe { w_ptr.add(k * c_in * c_out) },
+                        rs: w_rs,
+                        cs: w_cs,
+                    };
+                    if outs[m - 1] - outs[0] == (m - 1) as u32 {
+                        // Consecutive outputs: accumulate straight into the block.
+                        let first = outs[0] as usize - o0;
+                        // SAFETY: rows first..first+m lie in this block (segment of block b).
+                        unsafe {
+                            gemm_into(
+                                m,
+                                c_out,
+                                c_in,
+                                block.as_mut_ptr().add(first * c_out),
+                                c_out,
+                                true,
+                                lhs,
+                                rhs,
+                            )
+                        };
+                    } else {
+                        tbuf.clear();
+                        tbuf.resize(m * c_out, T::default());
+                        // SAFETY: tbuf holds m·c_out elements.
+                        unsafe {
+                            gemm_into(m, c_out, c_in, tbuf.as_mut_ptr(), c_out, false, lhs, rhs)
+                        };
+                        for (j, &o) in outs.iter().enumerate() {
+                            let dst = &mut block[(o as usize - o0) * c_out..][..c_out];
+                            for (d, &t) in dst.iter_mut().zip(&tbuf[j * c_out..(j + 1) * c_out]) {
+                                *d += t;
+                            }
                         }
                     }
                 }
-            }
+            })
         });
     y
 }
@@ -330,51 +336,53 @@ pub fn conv_weight_grad_chunked<T: Element>(
     let partials: Vec<Vec<T>> = tasks
         .par_iter()
         .map(|&(_, s, e)| {
-            let m = e - s;
-            let ins = &in_rows[s..e];
-            let outs = &out_rows[s..e];
-            if c_in.min(c_out) <= DIRECT_CHANNELS {
-                let mut part = vec![T::default(); size];
-                for (&i, &o) in ins.iter().zip(outs) {
-                    let xr = &x[i as usize * c_in..(i as usize + 1) * c_in];
-                    let gr = &g[o as usize * c_out..(o as usize + 1) * c_out];
-                    for (r, &xv) in xr.iter().enumerate() {
-                        for (p, &gv) in part[r * c_out..(r + 1) * c_out].iter_mut().zip(gr) {
-                            *p += xv * gv;
+            vectorized(|| {
+                let m = e - s;
+                let ins = &in_rows[s..e];
+                let outs = &out_rows[s..e];
+                if c_in.min(c_out) <= DIRECT_CHANNELS {
+                    let mut part = vec![T::default(); size];
+                    for (&i, &o) in ins.iter().zip(outs) {
+                        let xr = &x[i as usize * c_in..(i as usize + 1) * c_in];
+                        let gr = &g[o as usize * c_out..(o as usize + 1) * c_out];
+                        for (r, &xv) in xr.iter().enumerate() {
+                            for (p, &gv) in part[r * c_out..(r + 1) * c_out].iter_mut().zip(gr) {
+                                *p += xv * gv;
+                            }
                         }
                     }
+                    return part;
                 }
-                return part;
-            }
-            let mut xb = Vec::new();
-            let mut gb = Vec::new();
-            let xp = if consecutive(ins) {
-                &x[ins[0] as usize * c_in..]
-            } else {
-                gather(x, c_in, ins, &mut xb);
-                &xb[..]
-            };
-            let gp = if consecutive(outs) {
-                &g[outs[0] as usize * c_out..]
-            } else {
-                gather(g, c_out, outs, &mut gb);
-                &gb[..]
-            };
-            let mut part = vec![T::default(); size];
-            // lhs = xᵀ (c_in × m): element (r, j) = xp[j·c_in + r].
-            let lhs = View {
-                ptr: xp.as_ptr(),
-                rs: 1,
-                cs: c_in as isize,
-            };
-            let rhs = View {
-                ptr: gp.as_ptr(),
-                rs: c_out as isize,
-                cs: 1,
-            };
-            // SAFETY: xp holds m·c_in elements from its start, gp m·c_out, part c_in·c_out.
-            unsafe { gemm_into(c_in, c_out, m, part.as_mut_ptr(), c_out, false, lhs, rhs) };
-            part
+                let mut xb = Vec::new();
+                let mut gb = Vec::new();
+                let xp = if consecutive(ins) {
+                    &x[ins[0] as usize * c_in..]
+                } else {
+                    gather(x, c_in, ins, &mut xb);
+                    &xb[..]
+                };
+                let gp = if consecutive(outs) {
+                    &g[outs[0] as usize * c_out..]
+                } else {
+                    gather(g, c_out, outs, &mut gb);
+                    &gb[..]
+                };
+                let mut part = vec![T::default(); size];
+                // lhs = xᵀ (c_in × m): element (r, j) = xp[j·c_in + r].
+                let lhs = View {
+                    ptr: xp.as_ptr(),
+                    rs: 1,
+                    cs: c_in as isize,
+                };
+                let rhs = View {
+                    ptr: gp.as_ptr(),
+                    rs: c_out as isize,
+                    cs: 1,
+                };
+                // SAFETY: xp holds m·c_in elements from its start, gp m·c_out, part c_in·c_out.
+                unsafe { gemm_into(c_in, c_out, m, part.as_mut_ptr(), c_out, false, lhs, rhs) };
+                part
+            })
         })
         .collect();
     for (&(k, _, _), part) in tasks.iter().zip(&partials) {

@@ -11,6 +11,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Te
 use rayon::prelude::*;
 
 use crate::kernels::Real;
+use crate::simd::vectorized;
 
 /// Elements per parallel task of the row-wise loops.
 const CHUNK: usize = 1 << 14;
@@ -42,7 +43,7 @@ fn map_chunks<T: Real>(n: usize, f: impl Fn(usize, &mut [T]) + Sync) -> Vec<T> {
     let mut out = vec![T::default(); n];
     out.par_chunks_mut(CHUNK)
         .enumerate()
-        .for_each(|(c, o)| f(c * CHUNK, o));
+        .for_each(|(c, o)| vectorized(|| f(c * CHUNK, o)));
     out
 }
 
@@ -53,11 +54,13 @@ fn channel_sums(n: usize, c: usize, f: impl Fn(usize, usize) -> f64 + Sync) -> V
         .into_par_iter()
         .map(|chunk| {
             let mut acc = vec![0.0; c];
-            for r in chunk * rows..((chunk + 1) * rows).min(n) {
-                for (j, a) in acc.iter_mut().enumerate() {
-                    *a += f(r, j);
+            vectorized(|| {
+                for r in chunk * rows..((chunk + 1) * rows).min(n) {
+                    for (j, a) in acc.iter_mut().enumerate() {
+                        *a += f(r, j);
+                    }
                 }
-            }
+            });
             acc
         })
         .collect();
