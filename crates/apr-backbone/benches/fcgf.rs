@@ -15,7 +15,7 @@ use candle_nn::VarMap;
 use criterion::{Criterion, criterion_group, criterion_main};
 
 fn benches(c: &mut Criterion) {
-    apr_sparse::alloc::tune_allocator();
+    apr_sparse::runtime::tune();
     let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"))
         .join("kitti-00/sequences/00/velodyne/000000.bin");
     let Ok(cloud) = apr_cloud::io::read_kitti_bin(&path) else {

@@ -62,7 +62,7 @@ enum Command {
 }
 
 fn main() {
-    apr_sparse::alloc::tune_allocator();
+    apr_sparse::runtime::tune();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -66,6 +66,7 @@ fn tensor(points: &[[f32; 3]]) -> Tensor {
 }
 
 fn benches(c: &mut Criterion) {
+    apr_sparse::runtime::tune();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let (a, b, source) = match (scan(0), scan(10)) {
         (Some(s0), Some(s10)) => (sample(&s0, 1), sample(&s10, 2), "KITTI 00 frames 0 and 10"),

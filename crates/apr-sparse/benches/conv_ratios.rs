@@ -55,7 +55,7 @@ fn normal(seed: u64, n: usize, scale: f32) -> Vec<f32> {
 }
 
 fn main() {
-    apr_sparse::alloc::tune_allocator();
+    apr_sparse::runtime::tune();
     let rounds: usize = std::env::args()
         .filter_map(|a| a.parse().ok())
         .next()

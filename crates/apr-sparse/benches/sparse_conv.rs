@@ -88,7 +88,7 @@ fn gemm_routine(m: usize, n: usize, k: usize) -> impl FnMut() {
 }
 
 fn benches(c: &mut Criterion) {
-    apr_sparse::alloc::tune_allocator();
+    apr_sparse::runtime::tune();
     let Some(coords) = voxels() else {
         println!("SKIP: ../shared/data/kitti-00 is absent; nothing to bench");
         return;

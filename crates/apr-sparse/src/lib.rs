@@ -43,6 +43,7 @@ pub mod kernels;
 pub mod manager;
 pub mod norm;
 pub mod pointwise;
+pub mod runtime;
 mod simd;
 pub mod tensor;
 

@@ -34,6 +34,7 @@ fn config() -> ExperimentConfig {
 }
 
 fn bench(c: &mut Criterion) {
+    apr_sparse::runtime::tune();
     let root = kitti_root();
     if !root.is_dir() {
         eprintln!(
