@@ -260,7 +260,7 @@ impl BasicBlock {
     /// # Shapes
     /// * `x`: features `[N, C]`; result `[N, C]` on the same coordinates
     pub fn forward(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
-        let out = relu(&self.norm1.forward(&self.conv1.forward(x)?, train)?)?;
+        let out = self.norm1.forward_relu(&self.conv1.forward(x)?, train)?;
         let out = self.norm2.forward(&self.conv2.forward(&out)?, train)?;
         Ok(add_relu(&out, x)?)
     }
@@ -356,13 +356,16 @@ impl Fcgf {
                 self.config.in_channels
             )));
         }
+        // FCGF applies `MEF.relu` to every stage output, but a stage ends in its residual
+        // block's ReLU, so those ReLUs are the identity, in value and in gradient (the mask
+        // `y > 0` is the block's own), and are left out: seven fewer graph nodes, same bits.
         let out_s1 = self.enc1.forward(x, train)?;
-        let out_s2 = self.enc2.forward(&relu(&out_s1)?, train)?;
-        let out_s4 = self.enc3.forward(&relu(&out_s2)?, train)?;
-        let out_s8 = self.enc4.forward(&relu(&out_s4)?, train)?;
-        let out = relu(&self.dec4.forward(&relu(&out_s8)?, train)?)?;
-        let out = relu(&self.dec3.forward(&cat(&[&out, &out_s4])?, train)?)?;
-        let out = relu(&self.dec2.forward(&cat(&[&out, &out_s2])?, train)?)?;
+        let out_s2 = self.enc2.forward(&out_s1, train)?;
+        let out_s4 = self.enc3.forward(&out_s2, train)?;
+        let out_s8 = self.enc4.forward(&out_s4, train)?;
+        let out = self.dec4.forward(&out_s8, train)?;
+        let out = self.dec3.forward(&cat(&[&out, &out_s4])?, train)?;
+        let out = self.dec2.forward(&cat(&[&out, &out_s2])?, train)?;
         let out = relu(&self.conv1_tr.forward(&cat(&[&out, &out_s1])?)?)?;
         let out = self.final_.forward(&out)?;
         if self.config.normalize_feature {

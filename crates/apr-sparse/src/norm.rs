@@ -94,6 +94,24 @@ fn stats<T: Real>(x: &[T], n: usize, c: usize) -> Stats {
     Stats { mean, var }
 }
 
+/// `dy` where `y > 0`, else 0 (the ReLU's backward), over fixed chunks in parallel.
+fn relu_mask<T: Real>(dy: &[T], y: &[T]) -> Vec<T> {
+    let mut out = vec![T::default(); dy.len()];
+    out.par_chunks_mut(CHUNK_ROWS * 64)
+        .zip(
+            dy.par_chunks(CHUNK_ROWS * 64)
+                .zip(y.par_chunks(CHUNK_ROWS * 64)),
+        )
+        .for_each(|(o, (d, y))| {
+            vectorized(|| {
+                for ((o, &d), &y) in o.iter_mut().zip(d).zip(y) {
+                    *o = if y > T::default() { d } else { T::default() };
+                }
+            })
+        });
+    out
+}
+
 fn contiguous<'a, T: candle_core::WithDType>(
     s: &'a CpuStorage,
     l: &Layout,
@@ -105,11 +123,12 @@ fn contiguous<'a, T: candle_core::WithDType>(
     }
 }
 
-/// `y = (x − μ)/√(σ² + ε)·γ + β` with batch statistics; remembers them for the running update
-/// and the backward pass.
+/// `y = (x − μ)/√(σ² + ε)·γ + β` with batch statistics, followed by a ReLU when `relu`;
+/// remembers the statistics for the running update and the backward pass.
 #[derive(Debug, Clone)]
 struct BatchNormTrainOp {
     eps: f64,
+    relu: bool,
     stats: Arc<Mutex<Option<Stats>>>,
 }
 
@@ -139,6 +158,7 @@ impl BatchNormTrainOp {
         let shift: Vec<f64> = (0..c)
             .map(|j| b[j].to64() - st.mean[j] * scale[j])
             .collect();
+        let relu = self.relu;
         let mut y = vec![T::default(); n * c];
         y.par_chunks_mut(CHUNK_ROWS * c.max(1))
             .enumerate()
@@ -149,6 +169,12 @@ impl BatchNormTrainOp {
                     for (row, xr) in out.chunks_exact_mut(c).zip(xs.chunks_exact(c)) {
                         for (((o, &v), &a), &b) in row.iter_mut().zip(xr).zip(&scale).zip(&shift) {
                             *o = T::from64(v.to64() * a + b);
+                        }
+                        if relu {
+                            // The ReLU of the rounded output, exactly as a separate op.
+                            for o in row.iter_mut() {
+                                *o = if *o > T::default() { *o } else { T::default() };
+                            }
                         }
                     }
                 })
@@ -191,7 +217,7 @@ impl CustomOp3 for BatchNormTrainOp {
         x: &Tensor,
         gamma: &Tensor,
         _beta: &Tensor,
-        _y: &Tensor,
+        y: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let st = self
@@ -204,6 +230,11 @@ impl CustomOp3 for BatchNormTrainOp {
         let op = BatchNormBackwardOp {
             eps: self.eps,
             stats: st,
+            relu_output: if self.relu {
+                Some(y.contiguous()?)
+            } else {
+                None
+            },
         };
         let all = x.apply_op3_no_bwd(gamma, &grad.contiguous()?, &op)?;
         let dx = all.narrow(0, 0, n)?;
@@ -214,10 +245,12 @@ impl CustomOp3 for BatchNormTrainOp {
 }
 
 /// From `(x, γ, ∂L/∂y)`: rows `0..N` are `∂L/∂x`, row `N` is `∂L/∂γ`, row `N + 1` `∂L/∂β`.
+/// With `relu_output` (the fused ReLU's output), `∂L/∂y` is first masked by `y > 0`.
 #[derive(Debug, Clone)]
 struct BatchNormBackwardOp {
     eps: f64,
     stats: Stats,
+    relu_output: Option<Tensor>,
 }
 
 impl BatchNormBackwardOp {
@@ -234,6 +267,22 @@ impl BatchNormBackwardOp {
         let x = contiguous::<T>(s1, l1, "features")?;
         let g = contiguous::<T>(s2, l2, "weight")?;
         let dy = contiguous::<T>(s3, l3, "output gradient")?;
+        let masked: Vec<T>;
+        let dy = match &self.relu_output {
+            None => dy,
+            Some(y) => {
+                let (ys, yl) = y.storage_and_layout();
+                let candle_core::Storage::Cpu(ys) = &*ys else {
+                    candle_core::bail!("apr-sparse batch norm: the output is not on the CPU");
+                };
+                let y = contiguous::<T>(ys, yl, "output")?;
+                if y.len() != dy.len() {
+                    candle_core::bail!("apr-sparse batch norm: output and gradient differ in size");
+                }
+                masked = relu_mask(dy, y);
+                &masked
+            }
+        };
         let st = &self.stats;
         let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
         // Σ dy and Σ dy·(x − μ) per channel in one pass (chunk sums of 2C values, in order).
@@ -421,6 +470,20 @@ impl BatchNorm {
     /// # Shapes
     /// * `x`: `[N, C]` with `N ≥ 2` in training mode; result `[N, C]`
     pub fn forward_features(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.features(x, train, false)
+    }
+
+    /// `max(BN(x), 0)` on a feature matrix; in training mode one fused op whose backward
+    /// masks the gradient by the output (the same values and gradients, bit for bit, as
+    /// [`BatchNorm::forward_features`] followed by [`crate::pointwise::relu`]).
+    ///
+    /// # Shapes
+    /// * `x`: `[N, C]` with `N ≥ 2` in training mode; result `[N, C]`
+    pub fn forward_features_relu(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.features(x, train, true)
+    }
+
+    fn features(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
         let d = x.dims();
         if d.len() != 2 || d[1] != self.num_features {
             return Err(Error::shape(
@@ -435,7 +498,8 @@ impl BatchNorm {
                 .recip()?;
             let scale = (&self.weight * inv)?;
             let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
-            return Ok(channel_affine(x, &scale, &shift)?);
+            let y = channel_affine(x, &scale, &shift)?;
+            return Ok(if relu { crate::pointwise::relu(&y)? } else { y });
         }
         let n = d[0];
         if n < 2 {
@@ -447,6 +511,7 @@ impl BatchNorm {
         }
         let op = BatchNormTrainOp {
             eps: self.config.eps,
+            relu,
             stats: Arc::new(Mutex::new(None)),
         };
         let stats = op.stats.clone();
@@ -475,5 +540,13 @@ impl BatchNorm {
     /// * `x`: features `[N, C]`; result: features `[N, C]` on the same coordinates
     pub fn forward(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
         x.with_features(self.forward_features(x.features(), train)?)
+    }
+
+    /// [`BatchNorm::forward_features_relu`] on a sparse tensor's features.
+    ///
+    /// # Shapes
+    /// * `x`: features `[N, C]`; result: features `[N, C]` on the same coordinates
+    pub fn forward_relu(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
+        x.with_features(self.forward_features_relu(x.features(), train)?)
     }
 }

@@ -241,3 +241,51 @@ fn checkpoints_round_trip_and_name_their_errors() {
         Err(Error::Io { .. })
     ));
 }
+
+/// The fused batch norm + ReLU gives the same bits as batch norm followed by `relu`: the
+/// output and the gradients of the input, `γ` and `β`, in training mode, and the output in
+/// evaluation mode.
+#[test]
+fn fused_batch_norm_relu_equals_batch_norm_then_relu_bitwise() {
+    let x = candle_core::Var::from_tensor(&random_tensor(6, 2500, 7, DType::F32)).unwrap();
+    let probe = random_tensor(7, 2500, 7, DType::F32);
+    let vm = VarMap::new();
+    let bn = BatchNorm::new(
+        7,
+        BatchNormConfig::default(),
+        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let gamma = random_tensor(8, 1, 7, DType::F32).reshape(7).unwrap();
+    let beta = random_tensor(9, 1, 7, DType::F32).reshape(7).unwrap();
+    vm.data().lock().unwrap()["bn.weight"].set(&gamma).unwrap();
+    vm.data().lock().unwrap()["bn.bias"].set(&beta).unwrap();
+    let bits = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let run = |fused: bool| {
+        let y = if fused {
+            bn.forward_features_relu(&x, true).unwrap()
+        } else {
+            apr_sparse::pointwise::relu(&bn.forward_features(&x, true).unwrap()).unwrap()
+        };
+        let g = (&y * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let grad = |t: &candle_core::Tensor| bits(g.get(t).unwrap());
+        (
+            bits(&y),
+            grad(x.as_tensor()),
+            grad(bn.weight()),
+            grad(bn.bias()),
+        )
+    };
+    let (fused, composed) = (run(true), run(false));
+    assert!(fused.0.contains(&0.0) && fused.0.iter().any(|&v| v > 0.0));
+    assert_eq!(fused, composed);
+    let eval_fused = bits(&bn.forward_features_relu(&x, false).unwrap());
+    let eval =
+        bits(&apr_sparse::pointwise::relu(&bn.forward_features(&x, false).unwrap()).unwrap());
+    assert_eq!(eval_fused, eval);
+}
