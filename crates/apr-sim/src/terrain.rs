@@ -29,6 +29,8 @@ pub(crate) struct Horizon {
     num_bands: usize,
     /// `SECTORS × num_bands`, sector-major.
     max: Vec<f32>,
+    /// Running maximum of `max` over each sector's bands: `max_upto[k][b] = max(max[k][..=b])`.
+    max_upto: Vec<f32>,
 }
 
 /// A Z-up heightfield.
@@ -48,6 +50,38 @@ pub(crate) struct Terrain {
     /// Per tile, the maximum over it and its 8 neighbours.
     around_max: Vec<f32>,
     max_height: f32,
+    /// `cell` and the tile side for the grid walks.
+    cell_side: Side,
+    tile_side: Side,
+}
+
+/// The side of a grid's square cells, with its reciprocal when that is a power of two: then
+/// `x / len` and `x · (1 / len)` are the rounding of the same real number, so the walk may
+/// multiply instead of dividing and get the same bits.
+#[derive(Debug, Clone, Copy)]
+struct Side {
+    len: f32,
+    recip: Option<f32>,
+}
+
+impl Side {
+    fn new(len: f32) -> Side {
+        // A normal power of two has a zero mantissa; its reciprocal is exact (and normal).
+        let pow2 = len.is_normal() && len > 0.0 && len.to_bits() & 0x007f_ffff == 0;
+        Side {
+            len,
+            recip: pow2.then(|| 1.0 / len),
+        }
+    }
+
+    /// `x / len`.
+    #[inline]
+    fn div(self, x: f32) -> f32 {
+        match self.recip {
+            Some(r) => x * r,
+            None => x / self.len,
+        }
+    }
 }
 
 impl Terrain {
@@ -103,6 +137,8 @@ impl Terrain {
             tile_max,
             around_max,
             max_height,
+            cell_side: Side::new(cell),
+            tile_side: Side::new(cell * TILE as f32),
         }
     }
 
@@ -149,10 +185,19 @@ impl Terrain {
                 }
                 a
             });
+        let mut max_upto = max.clone();
+        if num_bands > 0 {
+            for sector in max_upto.chunks_mut(num_bands) {
+                for b in 1..num_bands {
+                    sector[b] = sector[b].max(sector[b - 1]);
+                }
+            }
+        }
         Horizon {
             origin,
             num_bands,
             max,
+            max_upto,
         }
     }
 
@@ -170,8 +215,26 @@ impl Terrain {
         if horiz < 1e-6 || horizon.num_bands == 0 {
             return self.cast(o, d, t_max);
         }
-        let bands = &horizon.max[sector * horizon.num_bands..(sector + 1) * horizon.num_bands];
+        let nb = horizon.num_bands;
+        let bands = &horizon.max[sector * nb..(sector + 1) * nb];
         let per_band = BAND / horiz;
+        // Most rays that end at an object (shallow rays to walls, cars) stay above every band
+        // they reach: skip the band loop below, with exactly its outcome. Bands past `reach`
+        // start at `ta ≥ t_max` (margin of two bands, 4 m, against roundings of ~1e-5 m),
+        // so the loop looks at none beyond it. Every band it looks at has `z_low ≥ z_min`:
+        // a descending ray's `z_low` uses `tb ≤ t_max`, a rising one's `ta ≥ 0`, and the
+        // roundings of `d·t` and `o + ·` are monotone. So none triggers when `z_min` exceeds
+        // their maximum: the loop returns `None` at the first band with `ta ≥ t_max` (band
+        // `reach + 1` at the latest, or the last band) or else walks past the bands. NaN
+        // bounds fail the comparison and take the loop.
+        let reach = ((t_max * horiz / BAND) as usize).saturating_add(2).min(nb - 1);
+        let z_min = o[2].min(o[2] + d[2] * t_max);
+        if z_min > horizon.max_upto[sector * nb + reach] {
+            if reach < nb - 1 || (nb - 1) as f32 * per_band >= t_max {
+                return None;
+            }
+            return self.cast_from(o, d, nb as f32 * per_band, t_max);
+        }
         for (b, &top) in bands.iter().enumerate() {
             let ta = b as f32 * per_band;
             if ta >= t_max {
@@ -282,18 +345,21 @@ impl Terrain {
         // (most rays, once the start is skipped ahead) walk cells directly.
         let horiz = (d[0] * d[0] + d[1] * d[1]).sqrt();
         let tile = self.cell * TILE as f32;
+        // The reciprocals every grid walk of this ray would compute (unused where `d` is 0).
+        let inv_d = [1.0 / d[0], 1.0 / d[1]];
         let mut result = None;
         if (t_max - t_start) * horiz <= 2.0 * tile {
-            self.walk_cells(o, d, t_start, t_max, 0, 0, self.nx, self.ny, &mut result);
+            self.walk_cells(o, d, inv_d, t_start, t_max, 0, 0, self.nx, self.ny, &mut result);
             return result;
         }
         traverse(
             [o[0], o[1]],
             [d[0], d[1]],
+            inv_d,
             t_start,
             t_max,
             [self.x0, self.y0],
-            tile,
+            self.tile_side,
             [self.ntx, self.nty],
             |ti, tj, ta, tb| {
                 let z_low = o[2] + d[2] * if d[2] < 0.0 { tb } else { ta };
@@ -303,7 +369,7 @@ impl Terrain {
                 let (ci0, cj0) = (ti * TILE, tj * TILE);
                 let ncx = TILE.min(self.nx - ci0);
                 let ncy = TILE.min(self.ny - cj0);
-                self.walk_cells(o, d, ta, tb, ci0, cj0, ncx, ncy, &mut result)
+                self.walk_cells(o, d, inv_d, ta, tb, ci0, cj0, ncx, ncy, &mut result)
             },
         );
         result
@@ -315,6 +381,7 @@ impl Terrain {
         &self,
         o: [f32; 3],
         d: [f32; 3],
+        inv_d: [f32; 2],
         ta: f32,
         tb: f32,
         ci0: usize,
@@ -330,10 +397,11 @@ impl Terrain {
         traverse(
             [o[0], o[1]],
             [d[0], d[1]],
+            inv_d,
             ta,
             tb,
             origin,
-            self.cell,
+            self.cell_side,
             [ncx, ncy],
             |ci, cj, ca, cb| {
                 let (i, j) = (ci0 + ci, cj0 + cj);
@@ -411,7 +479,7 @@ impl Terrain {
         } else {
             (h11 - h01, h01 - h00)
         };
-        let (hx, hy) = (hx / self.cell, hy / self.cell);
+        let (hx, hy) = (self.cell_side.div(hx), self.cell_side.div(hy));
         let n = (hx * hx + hy * hy + 1.0).sqrt();
         [-hx / n, -hy / n, 1.0 / n]
     }
@@ -419,17 +487,21 @@ impl Terrain {
 
 /// Visits, in order along the ray `o + t·d` (2-D), the cells of an `n[0] × n[1]` grid with
 /// lower corner `g0` and square cells of side `cell` that the ray crosses for `t` in
-/// `[t0, t1]`, calling `visit(i, j, t_enter, t_exit)` until it returns `true`.
+/// `[t0, t1]`, calling `visit(i, j, t_enter, t_exit)` until it returns `true`. `inv_d` is
+/// `1 / d`, per axis.
+#[allow(clippy::too_many_arguments)]
 fn traverse(
     o: [f32; 2],
     d: [f32; 2],
+    inv_d: [f32; 2],
     t0: f32,
     t1: f32,
     g0: [f32; 2],
-    cell: f32,
+    side: Side,
     n: [usize; 2],
     mut visit: impl FnMut(usize, usize, f32, f32) -> bool,
 ) {
+    let cell = side.len;
     let (mut ta, mut tb) = (t0, t1);
     for a in 0..2 {
         let lo = g0[a];
@@ -439,7 +511,7 @@ fn traverse(
                 return;
             }
         } else {
-            let inv = 1.0 / d[a];
+            let inv = inv_d[a];
             let (s0, s1) = ((lo - o[a]) * inv, (hi - o[a]) * inv);
             ta = ta.max(s0.min(s1));
             tb = tb.min(s0.max(s1));
@@ -455,7 +527,7 @@ fn traverse(
     for a in 0..2 {
         let p = o[a] + d[a] * ta;
         // `as usize` truncates (the floor of a non-negative value) and maps NaN to 0.
-        idx[a] = (((p - g0[a]) / cell).max(0.0) as usize).min(n[a] - 1);
+        idx[a] = (side.div(p - g0[a]).max(0.0) as usize).min(n[a] - 1);
         if d[a] > 0.0 {
             step[a] = 1;
             t_next[a] = (g0[a] + (idx[a] + 1) as f32 * cell - o[a]) / d[a];
