@@ -227,7 +227,9 @@ impl Terrain {
         // their maximum: the loop returns `None` at the first band with `ta ≥ t_max` (band
         // `reach + 1` at the latest, or the last band) or else walks past the bands. NaN
         // bounds fail the comparison and take the loop.
-        let reach = ((t_max * horiz / BAND) as usize).saturating_add(2).min(nb - 1);
+        let reach = ((t_max * horiz / BAND) as usize)
+            .saturating_add(2)
+            .min(nb - 1);
         let z_min = o[2].min(o[2] + d[2] * t_max);
         if z_min > horizon.max_upto[sector * nb + reach] {
             if reach < nb - 1 || (nb - 1) as f32 * per_band >= t_max {
@@ -349,7 +351,18 @@ impl Terrain {
         let inv_d = [1.0 / d[0], 1.0 / d[1]];
         let mut result = None;
         if (t_max - t_start) * horiz <= 2.0 * tile {
-            self.walk_cells(o, d, inv_d, t_start, t_max, 0, 0, self.nx, self.ny, &mut result);
+            self.walk_cells(
+                o,
+                d,
+                inv_d,
+                t_start,
+                t_max,
+                0,
+                0,
+                self.nx,
+                self.ny,
+                &mut result,
+            );
             return result;
         }
         traverse(
@@ -489,7 +502,6 @@ impl Terrain {
 /// lower corner `g0` and square cells of side `cell` that the ray crosses for `t` in
 /// `[t0, t1]`, calling `visit(i, j, t_enter, t_exit)` until it returns `true`. `inv_d` is
 /// `1 / d`, per axis.
-#[allow(clippy::too_many_arguments)]
 fn traverse(
     o: [f32; 2],
     d: [f32; 2],
@@ -523,7 +535,6 @@ fn traverse(
     let mut idx = [0usize; 2];
     let mut step = [0isize; 2];
     let mut t_next = [f32::INFINITY; 2];
-    let mut t_delta = [f32::INFINITY; 2];
     for a in 0..2 {
         let p = o[a] + d[a] * ta;
         // `as usize` truncates (the floor of a non-negative value) and maps NaN to 0.
@@ -531,13 +542,14 @@ fn traverse(
         if d[a] > 0.0 {
             step[a] = 1;
             t_next[a] = (g0[a] + (idx[a] + 1) as f32 * cell - o[a]) / d[a];
-            t_delta[a] = cell / d[a];
         } else if d[a] < 0.0 {
             step[a] = -1;
             t_next[a] = (g0[a] + idx[a] as f32 * cell - o[a]) / d[a];
-            t_delta[a] = -cell / d[a];
         }
     }
+    // The steps `cell / |d|`, divided out on an axis's first step only: most walks end in
+    // their first cell or two.
+    let mut t_delta = [f32::NAN; 2];
     let mut t = ta;
     loop {
         let axis = usize::from(t_next[1] < t_next[0]);
@@ -550,6 +562,14 @@ fn traverse(
             return;
         }
         idx[axis] = next as usize;
+        if t_delta[axis].is_nan() {
+            // The axis steps, so `d[axis]` is not 0.
+            t_delta[axis] = if d[axis] > 0.0 {
+                cell / d[axis]
+            } else {
+                -cell / d[axis]
+            };
+        }
         t_next[axis] += t_delta[axis];
         t = t_exit;
     }
