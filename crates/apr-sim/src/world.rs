@@ -519,6 +519,8 @@ struct Chunk {
     maxs: [[f32; LANES]; 3],
     /// The smallest [`SectorList`] gap of the chunk's boxes.
     gap: f32,
+    /// Each lane's gap (shrunk like `gap`; [`FAR_AWAY`] for padding), ascending.
+    lane_gaps: [f32; LANES],
 }
 
 /// The primitives of one sector: their ids in ascending order with the parry BVH over their
@@ -561,8 +563,10 @@ impl SectorList {
                     maxs: [[FAR_AWAY; LANES]; 3],
                     // Shrunk a little: a direction component may exceed 1 by a rounding.
                     gap: part[0].0 * GAP_SHRINK,
+                    lane_gaps: [FAR_AWAY; LANES],
                 };
-                for (l, &(_, p)) in part.iter().enumerate() {
+                for (l, &(g, p)) in part.iter().enumerate() {
+                    c.lane_gaps[l] = g * GAP_SHRINK;
                     let bb = &prim_aabbs[p as usize];
                     for a in 0..3 {
                         c.mins[a][l] = bb.mins[a];
@@ -731,7 +735,9 @@ impl Scene {
     /// of the town's coordinates, about 1e-4 m, of the primitive), hence of its box; and
     /// `t ≥` the point's horizontal distance from `o`. So every hit of the skipped primitives
     /// lies beyond `max(m, s_q)`: it could only have raised `m₂` above a value that already
-    /// exceeds `m` and `s_q`, which changes neither the hit nor the verdict. (Rays that start
+    /// exceeds `m` and `s_q`, which changes neither the hit nor the verdict. Within a chunk,
+    /// the test stops in the same way at the first lane whose own gap reaches that bound (the
+    /// lanes are in gap order too). (Rays that start
     /// past a window are not from the origin and look at every chunk.)
     fn first_flat(&self, list: &SectorList, ray: &Ray, bound: f32, from_origin: bool) -> Flat {
         let inv = inverse_direction(ray.dir);
@@ -767,6 +773,11 @@ impl Scene {
             while mask != 0 {
                 let l = mask.trailing_zeros() as usize;
                 mask &= mask - 1;
+                // The chunk-level stop below, per lane: lanes come by increasing gap, so the
+                // ones left lie at least `stop` away too.
+                if from_origin && chunk.lane_gaps[l] >= stop {
+                    break;
+                }
                 let Some(&p) = list.by_gap.get(c * LANES + l) else {
                     continue;
                 };
