@@ -680,4 +680,80 @@ mod tests {
             }
         }
     }
+
+    /// `cast_seen` before its skip of the band loop: the loop alone.
+    fn cast_seen_by_loop(
+        t: &Terrain,
+        horizon: &Horizon,
+        sector: usize,
+        o: [f32; 3],
+        d: [f32; 3],
+        t_max: f32,
+    ) -> Option<(f32, [f32; 3])> {
+        let horiz = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        if horiz < 1e-6 || horizon.num_bands == 0 {
+            return t.cast(o, d, t_max);
+        }
+        let nb = horizon.num_bands;
+        let bands = &horizon.max[sector * nb..(sector + 1) * nb];
+        let per_band = BAND / horiz;
+        for (b, &top) in bands.iter().enumerate() {
+            let ta = b as f32 * per_band;
+            if ta >= t_max {
+                return None;
+            }
+            let tb = (ta + per_band).min(t_max);
+            let z_low = o[2] + d[2] * if d[2] < 0.0 { tb } else { ta };
+            if z_low <= top {
+                return t.cast_from(o, d, ta, t_max);
+            }
+        }
+        t.cast_from(o, d, nb as f32 * per_band, t_max)
+    }
+
+    #[test]
+    fn skipping_the_band_loop_changes_no_bit() {
+        // Hilly ground of 2 m cells (the town's), higher than the sensor in places.
+        let (nx, ny, cell) = (120, 110, 2.0f32);
+        let mut h = Vec::new();
+        for j in 0..=ny {
+            for i in 0..=nx {
+                let (x, y) = (i as f32 * cell, j as f32 * cell);
+                h.push(
+                    1.5 * (x * 0.03).sin()
+                        + 0.8 * (y * 0.05).cos()
+                        + ((i * 7 + j * 13) % 5) as f32 * 0.05,
+                );
+            }
+        }
+        let t = Terrain::new(0.0, 0.0, cell, nx, ny, h);
+        let bits = |r: Option<(f32, [f32; 3])>| r.map(|(a, n)| (a.to_bits(), n.map(f32::to_bits)));
+        let mut skipped = 0;
+        for o in [[118.3f32, 104.9, 1.9], [40.2, 30.7, 3.5], [5.0, 200.0, 0.4]] {
+            let horizon = t.horizon(o, 120.0);
+            for k in 0..720 {
+                let az = k as f32 * 0.008_73;
+                for e in 0..40 {
+                    let el = (3.0 - e as f32 * 0.8).to_radians();
+                    let d = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
+                    let sector = crate::sectors::sector_of(d[0], d[1]);
+                    for t_max in [0.5f32, 3.0, 7.7, 19.0, 42.0, 80.0, 120.0] {
+                        let got = t.cast_seen(&horizon, sector, o, d, t_max);
+                        let want = cast_seen_by_loop(&t, &horizon, sector, o, d, t_max);
+                        assert_eq!(bits(got), bits(want), "o {o:?} d {d:?} t_max {t_max}");
+                        let nb = horizon.num_bands;
+                        let horiz = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                        let reach = ((t_max * horiz / BAND) as usize)
+                            .saturating_add(2)
+                            .min(nb - 1);
+                        skipped += usize::from(
+                            o[2].min(o[2] + d[2] * t_max) > horizon.max_upto[sector * nb + reach],
+                        );
+                    }
+                }
+            }
+        }
+        // The skip is taken often (not a vacuous test).
+        assert!(skipped > 10_000, "{skipped}");
+    }
 }
