@@ -16,19 +16,9 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::kernel_map::{KernelMap, kernel_offsets};
 use crate::kernels::{self, Element};
+use crate::storage;
 use crate::tensor::SparseTensor;
 use crate::{Error, Result};
-
-fn slice<'a, T: candle_core::WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("apr-sparse: {what} must be contiguous"),
-    }
-}
 
 /// `y = conv(x, W)` on a kernel map; with `weight_transposed` the weight is read as
 /// `[K, C_out, C_in]` and used transposed (this is how the input gradient runs).
@@ -59,8 +49,8 @@ impl ConvOp {
                 self.map.kernel_volume()
             );
         }
-        let x = slice::<T>(s1, l1, "features")?;
-        let w = slice::<T>(s2, l2, "weight")?;
+        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse: features")?;
+        let w = storage::contiguous::<T>(s2, l2, &"apr-sparse: weight")?;
         let y = kernels::conv_forward(&self.map, x, c_in, w, c_out, self.weight_transposed);
         Ok((y, Shape::from((self.map.num_out(), c_out))))
     }
@@ -158,8 +148,8 @@ impl WeightGradOp {
         if n_in != self.map.num_in() || n_out != self.map.num_out() {
             candle_core::bail!("apr-sparse weight gradient: shapes do not fit the kernel map");
         }
-        let x = slice::<T>(s1, l1, "features")?;
-        let g = slice::<T>(s2, l2, "output gradient")?;
+        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse: features")?;
+        let g = storage::contiguous::<T>(s2, l2, &"apr-sparse: output gradient")?;
         let dw = kernels::conv_weight_grad(&self.map, x, c_in, g, c_out);
         Ok((dw, Shape::from((self.map.kernel_volume(), c_in, c_out))))
     }

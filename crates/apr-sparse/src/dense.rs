@@ -18,6 +18,7 @@ use rayon::prelude::*;
 
 use crate::kernels::{Real, View, gemm_into};
 use crate::simd::vectorized;
+use crate::storage;
 use crate::{Error, Result};
 
 /// Rows per forward task.
@@ -38,17 +39,6 @@ pub enum Activation {
 #[derive(Debug, Clone, Copy)]
 struct LinearOp {
     activation: Activation,
-}
-
-fn data<'a, T: candle_core::WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("apr-sparse linear: {what} must be contiguous"),
-    }
 }
 
 /// Checks `x [N, in]`, `w [out, in]`, `b [out]` and returns `(N, in, out)`.
@@ -251,9 +241,9 @@ impl LinearOp {
         l3: &Layout,
     ) -> candle_core::Result<Vec<T>> {
         let (n, c_in, c_out) = dims(l1, l2, l3)?;
-        let x = data::<T>(s1, l1, "x")?;
-        let w = data::<T>(s2, l2, "weight")?;
-        let b = data::<T>(s3, l3, "bias")?;
+        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse linear: x")?;
+        let w = storage::contiguous::<T>(s2, l2, &"apr-sparse linear: weight")?;
+        let b = storage::contiguous::<T>(s3, l3, &"apr-sparse linear: bias")?;
         Ok(forward(x, w, b, n, c_in, c_out, self.activation))
     }
 }
@@ -334,22 +324,21 @@ impl LinearBackwardOp {
         l3: &Layout,
     ) -> candle_core::Result<Vec<T>> {
         let (n, c_in, c_out) = (self.n, self.c_in, self.c_out);
-        let x = data::<T>(s1, l1, "x")?;
-        let w = data::<T>(s2, l2, "weight")?;
-        let g = data::<T>(s3, l3, "output gradient")?;
-        let (ys, yl) = self.y.storage_and_layout();
-        let candle_core::Storage::Cpu(ys) = &*ys else {
-            candle_core::bail!("apr-sparse linear backward: the output is not on the CPU");
-        };
-        let y = data::<T>(ys, yl, "output")?;
-        if x.len() != n * c_in
-            || w.len() != c_out * c_in
-            || g.len() != n * c_out
-            || y.len() != g.len()
-        {
-            candle_core::bail!("apr-sparse linear backward: inputs do not fit the forward shapes");
-        }
-        Ok(backward(x, w, y, g, n, c_in, c_out, self.activation))
+        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse linear: x")?;
+        let w = storage::contiguous::<T>(s2, l2, &"apr-sparse linear: weight")?;
+        let g = storage::contiguous::<T>(s3, l3, &"apr-sparse linear: output gradient")?;
+        storage::with_slice::<T, _>(&self.y, &"apr-sparse linear: output", |y| {
+            if x.len() != n * c_in
+                || w.len() != c_out * c_in
+                || g.len() != n * c_out
+                || y.len() != g.len()
+            {
+                candle_core::bail!(
+                    "apr-sparse linear backward: inputs do not fit the forward shapes"
+                );
+            }
+            Ok(backward(x, w, y, g, n, c_in, c_out, self.activation))
+        })
     }
 }
 

@@ -45,6 +45,7 @@ pub mod norm;
 pub mod pointwise;
 pub mod runtime;
 mod simd;
+mod storage;
 pub mod tensor;
 
 pub use conv::{

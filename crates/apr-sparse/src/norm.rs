@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use crate::kernels::Real;
 use crate::pointwise::channel_affine;
 use crate::simd::vectorized;
+use crate::storage;
 use crate::tensor::SparseTensor;
 use crate::{Error, Result};
 
@@ -112,17 +113,6 @@ fn relu_mask<T: Real>(dy: &[T], y: &[T]) -> Vec<T> {
     out
 }
 
-fn contiguous<'a, T: candle_core::WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("apr-sparse batch norm: {what} must be contiguous"),
-    }
-}
-
 /// `y = (x − μ)/√(σ² + ε)·γ + β` with batch statistics, followed by a ReLU when `relu`;
 /// remembers the statistics for the running update and the backward pass.
 #[derive(Debug, Clone)]
@@ -143,9 +133,9 @@ impl BatchNormTrainOp {
         l3: &Layout,
     ) -> candle_core::Result<Vec<T>> {
         let (n, c) = l1.shape().dims2()?;
-        let x = contiguous::<T>(s1, l1, "features")?;
-        let g = contiguous::<T>(s2, l2, "weight")?;
-        let b = contiguous::<T>(s3, l3, "bias")?;
+        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse batch norm: features")?;
+        let g = storage::contiguous::<T>(s2, l2, &"apr-sparse batch norm: weight")?;
+        let b = storage::contiguous::<T>(s3, l3, &"apr-sparse batch norm: bias")?;
         if g.len() != c || b.len() != c {
             candle_core::bail!(
                 "apr-sparse batch norm: weight/bias length differs from {c} channels"
@@ -264,22 +254,21 @@ impl BatchNormBackwardOp {
         l3: &Layout,
     ) -> candle_core::Result<Vec<T>> {
         let (n, c) = l1.shape().dims2()?;
-        let x = contiguous::<T>(s1, l1, "features")?;
-        let g = contiguous::<T>(s2, l2, "weight")?;
-        let dy = contiguous::<T>(s3, l3, "output gradient")?;
+        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse batch norm: features")?;
+        let g = storage::contiguous::<T>(s2, l2, &"apr-sparse batch norm: weight")?;
+        let dy = storage::contiguous::<T>(s3, l3, &"apr-sparse batch norm: output gradient")?;
         let masked: Vec<T>;
         let dy = match &self.relu_output {
             None => dy,
             Some(y) => {
-                let (ys, yl) = y.storage_and_layout();
-                let candle_core::Storage::Cpu(ys) = &*ys else {
-                    candle_core::bail!("apr-sparse batch norm: the output is not on the CPU");
-                };
-                let y = contiguous::<T>(ys, yl, "output")?;
-                if y.len() != dy.len() {
-                    candle_core::bail!("apr-sparse batch norm: output and gradient differ in size");
-                }
-                masked = relu_mask(dy, y);
+                masked = storage::with_slice::<T, _>(y, &"apr-sparse batch norm: output", |y| {
+                    if y.len() != dy.len() {
+                        candle_core::bail!(
+                            "apr-sparse batch norm: output and gradient differ in size"
+                        );
+                    }
+                    Ok(relu_mask(dy, y))
+                })?;
                 &masked
             }
         };

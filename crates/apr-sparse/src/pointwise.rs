@@ -12,6 +12,7 @@ use rayon::prelude::*;
 
 use crate::kernels::Real;
 use crate::simd::vectorized;
+use crate::storage;
 
 /// Elements per parallel task of the row-wise loops.
 const CHUNK: usize = 1 << 14;
@@ -21,10 +22,7 @@ fn data<'a, T: candle_core::WithDType>(
     l: &Layout,
     op: &str,
 ) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => candle_core::bail!("{op}: inputs must be contiguous"),
-    }
+    storage::contiguous(s, l, &format_args!("{op}: an input"))
 }
 
 /// Dispatches a closure over the f32/f64 storage of the first argument.
