@@ -220,16 +220,6 @@ fn backward<T: Real>(
     out
 }
 
-macro_rules! dispatch {
-    ($s:expr, $op:ident . $f:ident ( $($arg:expr),* )) => {
-        match $s {
-            CpuStorage::F32(_) => CpuStorage::F32($op.$f::<f32>($($arg),*)?),
-            CpuStorage::F64(_) => CpuStorage::F64($op.$f::<f64>($($arg),*)?),
-            _ => candle_core::bail!("apr-sparse linear: features must be f32 or f64"),
-        }
-    };
-}
-
 impl LinearOp {
     fn fwd<T: Real>(
         &self,
@@ -264,7 +254,8 @@ impl CustomOp3 for LinearOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (n, _, c_out) = dims(l1, l2, l3)?;
         Ok((
-            dispatch!(s1, self.fwd(s1, l1, s2, l2, s3, l3)),
+            storage::by_float_type!(s1, "apr-sparse linear", |T| self
+                .fwd::<T>(s1, l1, s2, l2, s3, l3)),
             Shape::from((n, c_out)),
         ))
     }
@@ -358,7 +349,8 @@ impl CustomOp3 for LinearBackwardOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let len = self.n * self.c_in + self.c_out * self.c_in + self.c_out;
         Ok((
-            dispatch!(s1, self.run(s1, l1, s2, l2, s3, l3)),
+            storage::by_float_type!(s1, "apr-sparse linear backward", |T| self
+                .run::<T>(s1, l1, s2, l2, s3, l3)),
             Shape::from(len),
         ))
     }

@@ -189,17 +189,9 @@ impl CustomOp3 for BatchNormTrainOp {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let shape = l1.shape().clone();
-        match s1 {
-            CpuStorage::F32(_) => Ok((
-                CpuStorage::F32(self.fwd::<f32>(s1, l1, s2, l2, s3, l3)?),
-                shape,
-            )),
-            CpuStorage::F64(_) => Ok((
-                CpuStorage::F64(self.fwd::<f64>(s1, l1, s2, l2, s3, l3)?),
-                shape,
-            )),
-            _ => candle_core::bail!("apr-sparse batch norm: features must be f32 or f64"),
-        }
+        let out = storage::by_float_type!(s1, "apr-sparse batch norm", |T| self
+            .fwd::<T>(s1, l1, s2, l2, s3, l3));
+        Ok((out, shape))
     }
 
     fn bwd(
@@ -344,17 +336,9 @@ impl CustomOp3 for BatchNormBackwardOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (n, c) = l1.shape().dims2()?;
         let shape = Shape::from((n + 2, c));
-        match s1 {
-            CpuStorage::F32(_) => Ok((
-                CpuStorage::F32(self.run::<f32>(s1, l1, s2, l2, s3, l3)?),
-                shape,
-            )),
-            CpuStorage::F64(_) => Ok((
-                CpuStorage::F64(self.run::<f64>(s1, l1, s2, l2, s3, l3)?),
-                shape,
-            )),
-            _ => candle_core::bail!("apr-sparse batch norm: features must be f32 or f64"),
-        }
+        let out = storage::by_float_type!(s1, "apr-sparse batch norm backward", |T| self
+            .run::<T>(s1, l1, s2, l2, s3, l3));
+        Ok((out, shape))
     }
 }
 

@@ -25,17 +25,6 @@ fn data<'a, T: candle_core::WithDType>(
     storage::contiguous(s, l, &format_args!("{op}: an input"))
 }
 
-/// Dispatches a closure over the f32/f64 storage of the first argument.
-macro_rules! dispatch {
-    ($s:expr, $name:expr, $f:ident ( $($arg:expr),* )) => {
-        match $s {
-            CpuStorage::F32(_) => CpuStorage::F32($f::<f32>($($arg),*)?),
-            CpuStorage::F64(_) => CpuStorage::F64($f::<f64>($($arg),*)?),
-            _ => candle_core::bail!("{}: features must be f32 or f64", $name),
-        }
-    };
-}
-
 /// `f` over fixed chunks of `n` outputs, in parallel.
 fn map_chunks<T: Real>(n: usize, f: impl Fn(usize, &mut [T]) + Sync) -> Vec<T> {
     let mut out = vec![T::default(); n];
@@ -92,7 +81,10 @@ impl CustomOp1 for Relu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        Ok((dispatch!(s, "relu", relu_fwd(s, l)), l.shape().clone()))
+        Ok((
+            storage::by_float_type!(s, "relu", |T| relu_fwd::<T>(s, l)),
+            l.shape().clone(),
+        ))
     }
 
     fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
@@ -135,7 +127,7 @@ impl CustomOp2 for ReluMask {
             candle_core::bail!("relu backward: shapes differ");
         }
         Ok((
-            dispatch!(s1, "relu backward", mask_fwd(s1, l1, s2, l2)),
+            storage::by_float_type!(s1, "relu backward", |T| mask_fwd::<T>(s1, l1, s2, l2)),
             l1.shape().clone(),
         ))
     }
@@ -180,7 +172,7 @@ impl CustomOp2 for AddRelu {
             );
         }
         Ok((
-            dispatch!(s1, "add_relu", add_relu_fwd(s1, l1, s2, l2)),
+            storage::by_float_type!(s1, "add_relu", |T| add_relu_fwd::<T>(s1, l1, s2, l2)),
             l1.shape().clone(),
         ))
     }
@@ -259,7 +251,7 @@ impl CustomOp3 for Affine {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         Ok((
-            dispatch!(s1, "affine", affine_fwd(s1, l1, s2, l2, s3, l3)),
+            storage::by_float_type!(s1, "affine", |T| affine_fwd::<T>(s1, l1, s2, l2, s3, l3)),
             l1.shape().clone(),
         ))
     }
@@ -330,7 +322,9 @@ impl CustomOp3 for AffineBackward {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (n, c) = l1.shape().dims2()?;
         Ok((
-            dispatch!(s1, "affine backward", affine_bwd(s1, l1, s2, l2, s3, l3)),
+            storage::by_float_type!(s1, "affine backward", |T| affine_bwd::<T>(
+                s1, l1, s2, l2, s3, l3
+            )),
             Shape::from((n + 2, c)),
         ))
     }
@@ -389,7 +383,7 @@ impl CustomOp2 for BiasAdd {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         Ok((
-            dispatch!(s1, "add_bias", bias_fwd(s1, l1, s2, l2)),
+            storage::by_float_type!(s1, "add_bias", |T| bias_fwd::<T>(s1, l1, s2, l2)),
             l1.shape().clone(),
         ))
     }
@@ -428,7 +422,7 @@ impl CustomOp1 for ColumnSum {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (_, c) = l.shape().dims2()?;
         Ok((
-            dispatch!(s, "column sum", column_sum_fwd(s, l)),
+            storage::by_float_type!(s, "column sum", |T| column_sum_fwd::<T>(s, l)),
             Shape::from(c),
         ))
     }
@@ -482,7 +476,7 @@ impl CustomOp1 for L2Normalize {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         Ok((
-            dispatch!(s, "l2_normalize", l2_fwd(s, l, self.eps)),
+            storage::by_float_type!(s, "l2_normalize", |T| l2_fwd::<T>(s, l, self.eps)),
             l.shape().clone(),
         ))
     }
@@ -548,11 +542,9 @@ impl CustomOp3 for L2NormalizeBackward {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         Ok((
-            dispatch!(
-                s1,
-                "l2_normalize backward",
-                l2_bwd(s1, l1, s2, l2, s3, l3, self.eps)
-            ),
+            storage::by_float_type!(s1, "l2_normalize backward", |T| l2_bwd::<T>(
+                s1, l1, s2, l2, s3, l3, self.eps
+            )),
             l1.shape().clone(),
         ))
     }
