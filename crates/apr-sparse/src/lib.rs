@@ -16,6 +16,9 @@
 //!   fused `act(x·Wᵀ + b)` for per-point MLPs).
 //! * [`init`]: seeded initialisation through a `VarBuilder` backend; [`checkpoint`]: safetensors
 //!   save/load with stable names.
+//! * [`runtime::tune`] (binaries only): the allocator policy ([`alloc`]) and candle's element-wise
+//!   pool on the calling thread, so only rayon's pool runs in parallel. The kernels' element-wise
+//!   loops run AVX-512/AVX2-wide when the CPU has it (chosen at run time, same results).
 //!
 //! Semantics follow MinkowskiEngine 0.5 so converted FCGF weights load unchanged: kernels are
 //! `[K³, C_in, C_out]` in the offset order documented in [`kernel_map`] (x fastest), a
