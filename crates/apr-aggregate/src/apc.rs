@@ -33,15 +33,15 @@ pub struct Apc {
     pub disturbed: Vec<usize>,
     /// `key_from_frame` used for each non-key frame (disturbance included).
     pub key_from_frames: Vec<Pose>,
-    /// Centre of the crop sphere in key-frame coordinates [m].
+    /// Centre of the crop sphere in key-frame coordinates \[m\].
     pub crop_center: [f32; 3],
-    /// Radius of the crop sphere (the key frame's maximum range about the centre) [m].
+    /// Radius of the crop sphere (the key frame's maximum range about the centre) \[m\].
     pub crop_radius: f32,
     /// Points after the crop, before voxelization.
     pub num_cropped_points: usize,
 }
 
-/// The crop sphere of a key frame: (centre, squared radius [m²]).
+/// The crop sphere of a key frame: (centre, squared radius \[m²\]).
 pub fn crop_sphere(key: &PointCloud, center: CropCenter) -> Result<([f32; 3], f32)> {
     if key.is_empty() {
         return Err(Error::invalid(
@@ -75,7 +75,7 @@ pub fn crop_sphere(key: &PointCloud, center: CropCenter) -> Result<([f32; 3], f3
 /// The core of APG on frames in memory: aligns each `(frame, key_from_frame)` into the key
 /// frame, concatenates in the given order, crops and voxelizes (module docs, steps 2–5).
 ///
-/// Returns the APC cloud, the crop sphere (centre, radius [m]) and the number of points after
+/// Returns the APC cloud, the crop sphere (centre, radius \[m\]) and the number of points after
 /// the crop.
 pub fn aggregate(
     key: &PointCloud,

@@ -54,23 +54,23 @@ pub enum Disturbance {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AggregateConfig {
-    /// ψ, non-key frames on each side of the key frame [frames]. Reference key
+    /// ψ, non-key frames on each side of the key frame \[frames\]. Reference key
     /// `num_complement_one_side` (FCGF_APR scripts: 3).
     pub num_per_side: usize,
-    /// α, the distance step between non-key frames [m]: the i-th frame on a side is the
+    /// α, the distance step between non-key frames \[m\]: the i-th frame on a side is the
     /// temporally nearest one farther than i·α from the key frame. Reference key
     /// `complement_pair_dist` (FCGF_APR scripts: 10).
     pub spacing: f64,
-    /// The search window on each side [frames]; `None` = the reference's `10·ψ·α` (the metre
+    /// The search window on each side \[frames\]; `None` = the reference's `10·ψ·α` (the metre
     /// value read as a frame count, method-spec §5.4).
     pub window_frames: Option<usize>,
-    /// Voxel edge [m] (all KITTI/nuScenes experiments: 0.3).
+    /// Voxel edge \[m\] (all KITTI/nuScenes experiments: 0.3).
     pub voxel_size: f32,
     /// Voxelization flavour (FCGF_APR: first point; Predator_APR: centroid).
     pub voxelization: Voxelization,
     /// Centre of the crop sphere.
     pub crop_center: CropCenter,
-    /// N_disturb, non-key frames whose pose is rotated at random before aggregation [frames]
+    /// N_disturb, non-key frames whose pose is rotated at random before aggregation \[frames\]
     /// (paper Table 5: 0..5 of 6); 0 = off.
     pub num_disturbed: usize,
     /// The kind of random rotation applied to disturbed frames.
@@ -115,7 +115,7 @@ impl AggregateConfig {
         }
     }
 
-    /// The search window on each side [frames]: `window_frames`, or `floor(10·ψ·α)`.
+    /// The search window on each side \[frames\]: `window_frames`, or `floor(10·ψ·α)`.
     pub fn window(&self) -> usize {
         self.window_frames
             .unwrap_or_else(|| reference_window(self.num_per_side, self.spacing))

@@ -43,9 +43,9 @@ pub enum Error {
         index: usize,
         /// ψ.
         num_per_side: usize,
-        /// α [m].
+        /// α \[m\].
         spacing: f64,
-        /// The search window [frames].
+        /// The search window \[frames\].
         window_frames: usize,
     },
     /// The key frame has no points, so the crop radius (its maximum range) is undefined.

@@ -13,7 +13,7 @@
 //! Like the reference, a frame may appear twice when the distance to the key frame is not
 //! monotone in time (the vehicle turning back).
 
-/// Euclidean distance of two centres [m].
+/// Euclidean distance of two centres \[m\].
 #[inline]
 pub fn centre_distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
@@ -23,7 +23,7 @@ pub fn centre_distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 /// The 2ψ non-key frames of `key` (positions into `centres`), or `None` when the
 /// neighbourhood is incomplete or `key` is out of range; see the module docs.
 ///
-/// `num_per_side` = ψ, `spacing` = α [m], `window` = W [frames].
+/// `num_per_side` = ψ, `spacing` = α \[m\], `window` = W \[frames\].
 pub fn select_non_key_frames(
     centres: &[[f64; 3]],
     key: usize,

@@ -125,7 +125,7 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// User + system CPU time of this process [s], from `/proc/self/stat` (clock ticks of 10 ms).
+/// User + system CPU time of this process \[s\], from `/proc/self/stat` (clock ticks of 10 ms).
 fn cpu_seconds() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
     let after = stat.rsplit(')').next().unwrap_or("");

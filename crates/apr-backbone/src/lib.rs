@@ -75,24 +75,24 @@ impl std::str::FromStr for Preset {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FcgfConfig {
-    /// Input feature channels [1]; FCGF feeds one constant-one channel (method-spec §3.2).
+    /// Input feature channels \[1\]; FCGF feeds one constant-one channel (method-spec §3.2).
     pub in_channels: usize,
-    /// Encoder channels `C1..C4` of the strides 1, 2, 4, 8 [1].
+    /// Encoder channels `C1..C4` of the strides 1, 2, 4, 8 \[1\].
     pub channels: [usize; 4],
-    /// Decoder channels `T1..T4` [1]: `T4..T2` after the transposed convolutions to strides
+    /// Decoder channels `T1..T4` \[1\]: `T4..T2` after the transposed convolutions to strides
     /// 4, 2, 1, `T1` after the pointwise `conv1_tr`.
     pub tr_channels: [usize; 4],
-    /// Kernel size of the first convolution [voxels] (5 for KITTI, 7 for 3DMatch).
+    /// Kernel size of the first convolution \[voxels\] (5 for KITTI, 7 for 3DMatch).
     pub conv1_kernel_size: u32,
-    /// Descriptor dimension [1].
+    /// Descriptor dimension \[1\].
     pub out_channels: usize,
-    /// Batch-norm momentum, PyTorch convention [1].
+    /// Batch-norm momentum, PyTorch convention \[1\].
     pub bn_momentum: f64,
-    /// Batch-norm epsilon [1].
+    /// Batch-norm epsilon \[1\].
     pub bn_eps: f64,
     /// Whether the output rows are L2-normalised.
     pub normalize_feature: bool,
-    /// Added to the squared norm before the square root of the L2 normalisation [1]
+    /// Added to the squared norm before the square root of the L2 normalisation \[1\]
     /// (FCGF uses none; this keeps the gradient of an all-zero row finite).
     pub normalize_eps: f64,
 }

@@ -1,9 +1,9 @@
 //! A 5 × 7 bitmap font for printable ASCII, so the plots need no font file (a fresh machine
 //! has none). Each glyph is seven rows of five cells, `#` set and `.` clear, top row first.
 
-/// Glyph width and height [cells].
+/// Glyph width and height \[cells\].
 pub const GLYPH_W: usize = 5;
-/// Glyph height [cells].
+/// Glyph height \[cells\].
 pub const GLYPH_H: usize = 7;
 
 /// `(character, rows separated by spaces)`.

@@ -7,9 +7,9 @@ use crate::font::{GLYPH_H, GLYPH_W, glyph};
 /// An RGB image, row-major from the top row.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Canvas {
-    /// Width [pixels].
+    /// Width \[pixels\].
     pub width: u32,
-    /// Height [pixels].
+    /// Height \[pixels\].
     pub height: u32,
     /// 3 bytes per pixel.
     pub rgb: Vec<u8>,
@@ -83,7 +83,7 @@ impl Canvas {
     }
 
     /// Text with its top-left corner at `(x, y)`, each font cell `scale` pixels square.
-    /// Returns the width drawn [pixels].
+    /// Returns the width drawn \[pixels\].
     pub fn text(&mut self, x: i64, y: i64, s: &str, scale: i64, c: Rgb) -> i64 {
         let mut cx = x;
         for ch in s.chars() {
@@ -103,7 +103,7 @@ impl Canvas {
     }
 
     /// Text turned 90° counter-clockwise (reading upwards), its baseline's start at the
-    /// bottom-left corner `(x, y)`. Returns the height drawn [pixels].
+    /// bottom-left corner `(x, y)`. Returns the height drawn \[pixels\].
     pub fn text_up(&mut self, x: i64, y: i64, s: &str, scale: i64, c: Rgb) -> i64 {
         let mut cy = y;
         for ch in s.chars() {
@@ -123,12 +123,12 @@ impl Canvas {
         y - cy
     }
 
-    /// The width `s` would take [pixels].
+    /// The width `s` would take \[pixels\].
     pub fn text_width(s: &str, scale: i64) -> i64 {
         s.chars().count() as i64 * (GLYPH_W as i64 + 1) * scale
     }
 
-    /// Text height [pixels].
+    /// Text height \[pixels\].
     pub fn text_height(scale: i64) -> i64 {
         GLYPH_H as i64 * scale
     }

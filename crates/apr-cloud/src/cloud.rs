@@ -28,7 +28,7 @@ pub struct PointCloud {
     labels: Option<Vec<u32>>,
 }
 
-/// An axis-aligned box given by its two corners [m].
+/// An axis-aligned box given by its two corners \[m\].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Aabb {
     /// Smallest coordinate on each axis.
@@ -38,7 +38,7 @@ pub struct Aabb {
 }
 
 impl Aabb {
-    /// The box's extent on each axis [m].
+    /// The box's extent on each axis \[m\].
     pub fn extent(&self) -> [f32; 3] {
         [
             self.max[0] - self.min[0],
@@ -107,7 +107,7 @@ impl PointCloud {
         self.positions.is_empty()
     }
 
-    /// Positions [m], in the cloud's own frame.
+    /// Positions \[m\], in the cloud's own frame.
     pub fn positions(&self) -> &[[f32; 3]] {
         &self.positions
     }
@@ -292,7 +292,7 @@ impl PointCloud {
         Aabb::from_points(&self.positions)
     }
 
-    /// Points strictly closer than `radius` [m] to `center` (strict `<`, as the APR APC crop).
+    /// Points strictly closer than `radius` \[m\] to `center` (strict `<`, as the APR APC crop).
     pub fn crop_sphere(&self, center: [f32; 3], radius: f32) -> PointCloud {
         let r2 = radius * radius;
         self.filter(|_, p| dist_sq(p, &center) < r2)

@@ -33,9 +33,9 @@ pub enum Error {
     BadRecordSize {
         /// The file.
         path: PathBuf,
-        /// File size [bytes].
+        /// File size \[bytes\].
         len: u64,
-        /// Size of one point record [bytes].
+        /// Size of one point record \[bytes\].
         record: usize,
     },
     /// A header (PLY, PCD, NPY) that cannot be parsed or contradicts itself.

@@ -24,7 +24,7 @@
 //!   with room to spare (every point outside that subtree is then provably farther), and
 //!   searches only that subtree. Results are returned in query order.
 //!
-//! Distances are *squared* wherever they are returned (`distance_sq`, [m²]); radius arguments
+//! Distances are *squared* wherever they are returned (`distance_sq`, \[m²\]); radius arguments
 //! are plain metres. All queries are exact. **Ties** (points at exactly the same `f32` squared
 //! distance, computed as `dx² + dy² + dz²` in that order, like [`crate::dist_sq`]) resolve to
 //! the lower original index: `nearest` returns the first index of the minimum, as a brute-force
@@ -35,12 +35,12 @@ use rayon::prelude::*;
 
 use crate::{Error, Result};
 
-/// One neighbour: its index in the indexed point set and its squared distance [m²].
+/// One neighbour: its index in the indexed point set and its squared distance \[m²\].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Neighbor {
     /// Index into the points the tree was built from.
     pub index: u32,
-    /// Squared Euclidean distance to the query [m²].
+    /// Squared Euclidean distance to the query \[m²\].
     pub distance_sq: f32,
 }
 
@@ -306,7 +306,7 @@ impl KdTree {
         self.knn_bounded(query, k, f32::INFINITY)
     }
 
-    /// Every point within `radius` [m] (inclusive), closest first, ties by index.
+    /// Every point within `radius` \[m\] (inclusive), closest first, ties by index.
     pub fn within(&self, query: &[f32; 3], radius: f32) -> Vec<Neighbor> {
         let mut v = self.within_unsorted(query, radius);
         v.sort_unstable_by(|a, b| {
@@ -317,7 +317,7 @@ impl KdTree {
         v
     }
 
-    /// Every point within `radius` [m] (inclusive), in no particular order (faster).
+    /// Every point within `radius` \[m\] (inclusive), in no particular order (faster).
     pub fn within_unsorted(&self, query: &[f32; 3], radius: f32) -> Vec<Neighbor> {
         let r2 = radius * radius;
         let mut out = Vec::new();
@@ -340,7 +340,7 @@ impl KdTree {
         out
     }
 
-    /// At most `max_nn` nearest points within `radius` [m] (inclusive), closest first: Open3D's
+    /// At most `max_nn` nearest points within `radius` \[m\] (inclusive), closest first: Open3D's
     /// `KDTreeSearchParamHybrid(radius, max_nn)` semantics.
     pub fn hybrid(&self, query: &[f32; 3], radius: f32, max_nn: usize) -> Vec<Neighbor> {
         if radius < 0.0 || radius.is_nan() {
@@ -705,7 +705,7 @@ impl Builder<'_> {
 }
 
 /// The cubic grid Morton codes are computed on: the points' bounding box corner and its widest
-/// extent [m].
+/// extent \[m\].
 #[derive(Debug, Clone, Copy)]
 struct MortonFrame {
     origin: [f32; 3],

@@ -2,7 +2,7 @@
 
 use crate::{KdTree, Pose, Result, transform_points};
 
-/// Fraction of `source` points that have a `target` point within `radius` [m] after mapping
+/// Fraction of `source` points that have a `target` point within `radius` \[m\] after mapping
 /// the source by `target_from_source`; 0 for an empty source.
 ///
 /// The ratio is directional (÷ source points). Symmetric variants are built by the caller

@@ -76,18 +76,18 @@ pub enum Step {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AprPairConfig {
-    /// d1, the lower end of the distance range [m] (`--pair_min_dist`).
+    /// d1, the lower end of the distance range \[m\] (`--pair_min_dist`).
     pub min_distance: f64,
-    /// d2, the upper end [m] (`--pair_max_dist`).
+    /// d2, the upper end \[m\] (`--pair_max_dist`).
     pub max_distance: f64,
-    /// ψ, non-key frames per side of each key frame's APC [frames] (`num_complement_one_side`).
+    /// ψ, non-key frames per side of each key frame's APC \[frames\] (`num_complement_one_side`).
     pub num_per_side: usize,
-    /// α, spacing of the non-key frames [m] (`complement_pair_dist`).
+    /// α, spacing of the non-key frames \[m\] (`complement_pair_dist`).
     pub spacing: f64,
     /// Require both frames of a pair to have their 2ψ non-key frames (the reference always does,
     /// also for test lists).
     pub require_non_key_frames: bool,
-    /// The search window [frames]; `None` = `floor(10·ψ·α)` as the reference.
+    /// The search window \[frames\]; `None` = `floor(10·ψ·α)` as the reference.
     pub window_frames: Option<usize>,
     /// Where to start.
     pub start: StartFrame,
@@ -123,7 +123,7 @@ impl AprPairConfig {
         }
     }
 
-    /// The search window [frames].
+    /// The search window \[frames\].
     pub fn window(&self) -> usize {
         self.window_frames
             .unwrap_or_else(|| apr_aggregate::reference_window(self.num_per_side, self.spacing))
@@ -211,9 +211,9 @@ pub struct DistilledPair {
     pub t0: usize,
     /// Position of the partner (the target), `t1 > t0`.
     pub t1: usize,
-    /// The drawn distance d of the iteration that produced the pair [m] (10 for the fixed rule).
+    /// The drawn distance d of the iteration that produced the pair \[m\] (10 for the fixed rule).
     pub target_distance: f64,
-    /// The LiDAR-centre distance of the pair [m].
+    /// The LiDAR-centre distance of the pair \[m\].
     pub distance: f64,
 }
 
@@ -275,9 +275,9 @@ pub fn distill_apr(centres: &[[f64; 3]], config: &AprPairConfig) -> Result<Vec<D
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FixedDistanceConfig {
-    /// The distance the partner must not exceed [m].
+    /// The distance the partner must not exceed \[m\].
     pub distance: f64,
-    /// The search window [frames].
+    /// The search window \[frames\].
     pub window_frames: usize,
     /// The start position.
     pub start: usize,

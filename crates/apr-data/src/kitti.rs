@@ -4,7 +4,7 @@
 //! * `poses.txt` (SemanticKITTI, `sequences/NN/`) and `poses/NN.txt` (official odometry ground
 //!   truth): one row-major 3×4 matrix `world_from_cam0` per line, 12 numbers.
 //! * `calib.txt`: `KEY: v…` lines; `Tr` (12 numbers) is `cam0_from_velo`.
-//! * `times.txt`: one timestamp [s] per line.
+//! * `times.txt`: one timestamp \[s\] per line.
 //!
 //! The LiDAR pose is `world_from_velo = Tr⁻¹ · P · Tr` ([`lidar_poses`]): `Tr` maps LiDAR points
 //! into camera 0, `P` maps camera 0 of frame i into camera 0 of frame 0, and the outer `Tr⁻¹`
@@ -159,7 +159,7 @@ pub fn write_calib_tr(path: &Path, cam_from_velo: &Pose) -> Result<()> {
     Ok(())
 }
 
-/// Reads `times.txt`: one timestamp [s] per line.
+/// Reads `times.txt`: one timestamp \[s\] per line.
 pub fn read_times(path: &Path) -> Result<Vec<f64>> {
     let text = read_text(path, "times file")?;
     data_lines(path, &text)?

@@ -23,9 +23,9 @@ use crate::{
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LowOverlapPass {
-    /// Upper end of the distance range [m] (the lower end is [`LowOverlapConfig::min_distance`]).
+    /// Upper end of the distance range \[m\] (the lower end is [`LowOverlapConfig::min_distance`]).
     pub max_distance: f64,
-    /// Start position of the pass [frames].
+    /// Start position of the pass \[frames\].
     pub start: usize,
 }
 
@@ -35,9 +35,9 @@ pub struct LowOverlapPass {
 pub struct LowOverlapConfig {
     /// The passes, run in order; the list keeps pass order, then sequence order.
     pub passes: Vec<LowOverlapPass>,
-    /// Lower end of every pass's distance range [m].
+    /// Lower end of every pass's distance range \[m\].
     pub min_distance: f64,
-    /// The `t0` step after an accepted candidate [frames].
+    /// The `t0` step after an accepted candidate \[frames\].
     pub stride: usize,
     /// Everything else of APR's rule (ψ, α, neighbourhood requirement, seed); its distance
     /// range, start and step are overridden per pass.
@@ -46,7 +46,7 @@ pub struct LowOverlapConfig {
     pub overlap: OverlapConfig,
     /// Keep pairs whose overlap is at most this ratio (paper: 0.3).
     pub max_overlap: f64,
-    /// Prepared scans kept per sequence while computing overlaps [frames].
+    /// Prepared scans kept per sequence while computing overlaps \[frames\].
     pub cache_capacity: usize,
 }
 

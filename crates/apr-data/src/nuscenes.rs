@@ -176,7 +176,7 @@ pub struct NuscenesFrame {
     pub sample_token: String,
     /// The scene's name (`scene-0061`).
     pub scene: String,
-    /// Sweep timestamp [µs].
+    /// Sweep timestamp \[µs\].
     pub timestamp_us: i64,
     /// The `.pcd.bin` file.
     pub path: PathBuf,

@@ -69,11 +69,11 @@ pub enum OverlapDownsample {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct OverlapConfig {
-    /// Voxel edge of the downsampling [m].
+    /// Voxel edge of the downsampling \[m\].
     pub voxel_size: f32,
     /// Downsampling flavour.
     pub downsample: OverlapDownsample,
-    /// A point overlaps when the other scan has a point within this distance [m].
+    /// A point overlaps when the other scan has a point within this distance \[m\].
     pub radius: f32,
     /// How the two directional ratios combine.
     pub direction: OverlapDirection,
@@ -146,7 +146,7 @@ fn cell_key(c: [i64; 3]) -> u64 {
 }
 
 impl RadiusGrid {
-    /// Indexes `points` for queries of radius `radius` [m] (> 0, finite; points finite).
+    /// Indexes `points` for queries of radius `radius` \[m\] (> 0, finite; points finite).
     pub fn new(points: &[[f32; 3]], radius: f32) -> Result<RadiusGrid> {
         if !(radius.is_finite() && radius > 0.0) {
             return Err(Error::invalid(

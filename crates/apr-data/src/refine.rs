@@ -44,11 +44,11 @@ pub enum Composition {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct IcpRefineConfig {
-    /// Voxel edge of the quantization before ICP [m]; `None` = the full scans (Predator).
+    /// Voxel edge of the quantization before ICP \[m\]; `None` = the full scans (Predator).
     pub voxel_size: Option<f32>,
-    /// ICP correspondence distance [m].
+    /// ICP correspondence distance \[m\].
     pub max_correspondence_distance: f64,
-    /// ICP iteration cap [iterations].
+    /// ICP iteration cap \[iterations\].
     pub max_iterations: usize,
     /// How `T_icp` and the prior compose.
     pub composition: Composition,

@@ -51,7 +51,7 @@ impl PoseSource {
 pub struct SequenceOptions {
     /// Pose source (default: SemanticKITTI, as APR).
     pub pose_source: PoseSource,
-    /// Frames kept in memory [frames]; 0 disables the cache. Default 32 (about 64 MB of
+    /// Frames kept in memory \[frames\]; 0 disables the cache. Default 32 (about 64 MB of
     /// KITTI scans).
     pub frame_cache_capacity: usize,
 }
@@ -344,17 +344,17 @@ impl Sequence {
         self.camera_poses.as_deref()
     }
 
-    /// LiDAR centres (translations of the LiDAR poses) [m].
+    /// LiDAR centres (translations of the LiDAR poses) \[m\].
     pub fn lidar_centres(&self) -> Vec<[f64; 3]> {
         centres(&self.poses)
     }
 
-    /// Camera-0 centres [m] (what FCGF's 10 m rule measures), for the KITTI layouts.
+    /// Camera-0 centres \[m\] (what FCGF's 10 m rule measures), for the KITTI layouts.
     pub fn camera_centres(&self) -> Option<Vec<[f64; 3]>> {
         self.camera_poses.as_deref().map(centres)
     }
 
-    /// Timestamps [s], where the sequence has `times.txt`.
+    /// Timestamps \[s\], where the sequence has `times.txt`.
     pub fn times(&self) -> Option<&[f64]> {
         self.times.as_deref()
     }

@@ -23,7 +23,7 @@ pub struct ChamferTarget {
 }
 
 impl ChamferTarget {
-    /// Indexes `points` [m]; the tensor is `[M, 3]` of `dtype` on `device`. Fails on an empty
+    /// Indexes `points` \[m\]; the tensor is `[M, 3]` of `dtype` on `device`. Fails on an empty
     /// set and on non-finite coordinates.
     pub fn new(points: &[[f32; 3]], dtype: DType, device: &Device) -> Result<ChamferTarget> {
         if points.is_empty() {
@@ -48,7 +48,7 @@ impl ChamferTarget {
         })
     }
 
-    /// The points [m].
+    /// The points \[m\].
     pub fn points(&self) -> &[[f32; 3]] {
         &self.points
     }
@@ -107,7 +107,7 @@ fn nan_like(t: &Tensor) -> Result<Tensor> {
     Ok(Tensor::new(f64::NAN, t.device())?.to_dtype(t.dtype())?)
 }
 
-/// The Chamfer distance between two point sets [m²], differentiable in both.
+/// The Chamfer distance between two point sets \[m²\], differentiable in both.
 ///
 /// Non-finite coordinates give a NaN loss (what the reference's Chamfer gives), so a training
 /// loop that skips non-finite losses also skips a diverged step; an empty set is an error.
@@ -128,7 +128,7 @@ pub fn chamfer_distance(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     Ok((ab + ba)?)
 }
 
-/// The Chamfer distance between a (differentiable) point set and a fixed target [m²].
+/// The Chamfer distance between a (differentiable) point set and a fixed target \[m²\].
 ///
 /// # Shapes
 /// * `points`: `[N, 3]` of the target's dtype; result: a scalar

@@ -50,13 +50,13 @@ pub enum Anchor {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AsymmetricConfig {
-    /// Widths of the hidden layers, input side first [channels]; may be empty (one `Linear`).
+    /// Widths of the hidden layers, input side first \[channels\]; may be empty (one `Linear`).
     pub hidden_channels: Vec<usize>,
     /// Sign of the offsets.
     pub offsets: OffsetMode,
-    /// Batch-norm momentum, PyTorch convention [1].
+    /// Batch-norm momentum, PyTorch convention \[1\].
     pub bn_momentum: f64,
-    /// Batch-norm epsilon [1].
+    /// Batch-norm epsilon \[1\].
     pub bn_eps: f64,
 }
 
@@ -79,15 +79,15 @@ impl Default for AsymmetricConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SymmetricConfig {
-    /// Encoder channels `C1..C4` of the U-Net [channels].
+    /// Encoder channels `C1..C4` of the U-Net \[channels\].
     pub channels: [usize; 4],
-    /// Decoder channels `T1..T4` of the U-Net [channels].
+    /// Decoder channels `T1..T4` of the U-Net \[channels\].
     pub tr_channels: [usize; 4],
-    /// Kernel size of its first convolution [voxels].
+    /// Kernel size of its first convolution \[voxels\].
     pub conv1_kernel_size: u32,
-    /// Batch-norm momentum, PyTorch convention [1].
+    /// Batch-norm momentum, PyTorch convention \[1\].
     pub bn_momentum: f64,
-    /// Batch-norm epsilon [1].
+    /// Batch-norm epsilon \[1\].
     pub bn_eps: f64,
     /// L2-normalise each voxel's `3φ` output vector before scaling by the voxel size. FCGF_APR
     /// does (its generator shares the encoder's `normalize_feature = True`), which pins the

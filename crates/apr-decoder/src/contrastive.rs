@@ -37,19 +37,19 @@ use crate::{Error, Result};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ContrastiveConfig {
-    /// Positive pairs sampled per batch element [pairs].
+    /// Positive pairs sampled per batch element \[pairs\].
     pub num_pos_per_batch: usize,
-    /// Hardest-negative candidates sampled per batch element and side [points].
+    /// Hardest-negative candidates sampled per batch element and side \[points\].
     pub num_hn_samples_per_batch: usize,
-    /// Margin of the positive term, on the *squared* feature distance [1].
+    /// Margin of the positive term, on the *squared* feature distance \[1\].
     pub pos_margin: f64,
-    /// Margin of the negative term, on the feature distance (squared hinge) [1].
+    /// Margin of the negative term, on the feature distance (squared hinge) \[1\].
     pub neg_margin: f64,
-    /// Weight of the negative term [1].
+    /// Weight of the negative term \[1\].
     pub neg_weight: f64,
-    /// Added under the square root of the feature distance [1].
+    /// Added under the square root of the feature distance \[1\].
     pub eps: f64,
-    /// Radius of positive-pair mining in voxels [voxels]: a source voxel (transformed by the
+    /// Radius of positive-pair mining in voxels \[voxels\]: a source voxel (transformed by the
     /// ground truth) and every target voxel within `positive_radius_voxels · voxel_size` form
     /// a pair ([`crate::positive_pairs`]).
     pub positive_radius_voxels: f64,

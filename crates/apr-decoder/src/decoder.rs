@@ -35,9 +35,9 @@ pub struct Reconstruction {
     /// The rows of the input sparse tensor that belong to this cloud, in row order; voxel `i`
     /// of this reconstruction is row `rows[i]`.
     pub rows: Vec<u32>,
-    /// The offsets `Δ_ij` [m], `[N·φ, 3]`, row `i·φ + j`.
+    /// The offsets `Δ_ij` \[m\], `[N·φ, 3]`, row `i·φ + j`.
     pub offsets: Tensor,
-    /// The reconstructed points `a_i + Δ_ij` [m], `[N·φ, 3]`, row `i·φ + j`.
+    /// The reconstructed points `a_i + Δ_ij` \[m\], `[N·φ, 3]`, row `i·φ + j`.
     pub points: Tensor,
 }
 
@@ -138,7 +138,7 @@ impl Decoder {
     }
 
     /// Decodes and fuses: one [`Reconstruction`] per batch index of `x`, in increasing batch
-    /// index, with offsets `Δ = v·b` [m] added to the voxel anchors of [`DecoderConfig::anchor`].
+    /// index, with offsets `Δ = v·b` \[m\] added to the voxel anchors of [`DecoderConfig::anchor`].
     ///
     /// # Shapes
     /// * `x`: features `[N, in_channels]` at tensor stride 1 (see [`Decoder::forward`])
@@ -273,7 +273,7 @@ fn select_rows(x: &Tensor, rows: &[u32]) -> Result<Tensor> {
     Ok(x.index_select(&idx, 0)?)
 }
 
-/// The anchor of every voxel [m]: `v·c` ([`Anchor::VoxelCorner`]) or `v·(c + ½)`
+/// The anchor of every voxel \[m\]: `v·c` ([`Anchor::VoxelCorner`]) or `v·(c + ½)`
 /// ([`Anchor::VoxelCenter`]) for integer voxel coordinates `c`.
 ///
 /// # Shapes

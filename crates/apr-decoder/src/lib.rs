@@ -9,7 +9,7 @@
 //!     sweeps [`PAPER_HIDDEN_SIZES`]), then `Linear(→ 3φ) → ReLU`, run per cloud; or
 //!   - **symmetric** (APR(s)): an FCGF residual U-Net (`apr_backbone::Fcgf`, ResUNetFatBN
 //!     channels by default) from the encoder's sparse output to `3φ` channels, run per batch.
-//! * Fusion ([`Decoder::reconstruct`], [`fuse`]): offsets × voxel size [m] added to the voxel
+//! * Fusion ([`Decoder::reconstruct`], [`fuse`]): offsets × voxel size \[m\] added to the voxel
 //!   anchor (FCGF_APR: the voxel's integer corner `v·c`) give the `φ·N` reconstructed points.
 //! * Losses: [`chamfer_distance`] / [`chamfer_distance_to`] (paper Eq. 1), [`offset_l2`]
 //!   (Eq. 2), [`hardest_contrastive`] (FCGF's `L_ML`, method-spec §3.5), combined by

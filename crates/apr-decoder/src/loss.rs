@@ -80,7 +80,7 @@ impl LossConfig {
     }
 }
 
-/// The mean squared offset `mean_{ij} ‖Δ_ij‖²` [m²] (FCGF_APR's `regularization_type='L2'`).
+/// The mean squared offset `mean_{ij} ‖Δ_ij‖²` \[m²\] (FCGF_APR's `regularization_type='L2'`).
 ///
 /// # Shapes
 /// * `offsets`: `[M, 3]`, `M ≥ 1`; result: a scalar
@@ -98,9 +98,9 @@ pub fn offset_l2(offsets: &Tensor) -> Result<Tensor> {
 /// The reconstruction terms of one cloud.
 #[derive(Debug, Clone)]
 pub struct ReconstructionLoss {
-    /// `CD(P̂, APC)` [m²], a scalar.
+    /// `CD(P̂, APC)` \[m²\], a scalar.
     pub chamfer: Tensor,
-    /// `mean ‖Δ‖²` [m²], a scalar.
+    /// `mean ‖Δ‖²` \[m²\], a scalar.
     pub offset_l2: Tensor,
 }
 
@@ -108,7 +108,7 @@ pub struct ReconstructionLoss {
 /// the regulariser of their `offsets`.
 ///
 /// # Shapes
-/// * `points`, `offsets`: `[M, 3]` [m] (a [`crate::Reconstruction`]'s fields); results: scalars
+/// * `points`, `offsets`: `[M, 3]` \[m\] (a [`crate::Reconstruction`]'s fields); results: scalars
 pub fn reconstruction_loss(
     points: &Tensor,
     offsets: &Tensor,
@@ -127,22 +127,22 @@ pub struct TotalLoss {
     pub total: Tensor,
     /// `L_ML`.
     pub metric: Tensor,
-    /// `Σ_clouds CD` [m²] (unweighted).
+    /// `Σ_clouds CD` \[m²\] (unweighted).
     pub chamfer: Tensor,
-    /// `Σ_clouds mean ‖Δ‖²` [m²] (unweighted).
+    /// `Σ_clouds mean ‖Δ‖²` \[m²\] (unweighted).
     pub offset_l2: Tensor,
 }
 
 /// [`TotalLoss`] as plain numbers, for logging.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LossValues {
-    /// `L` [1].
+    /// `L` \[1\].
     pub total: f64,
-    /// `L_ML` [1].
+    /// `L_ML` \[1\].
     pub metric: f64,
-    /// `Σ CD` [m²].
+    /// `Σ CD` \[m²\].
     pub chamfer: f64,
-    /// `Σ mean ‖Δ‖²` [m²].
+    /// `Σ mean ‖Δ‖²` \[m²\].
     pub offset_l2: f64,
 }
 

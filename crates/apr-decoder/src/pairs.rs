@@ -10,7 +10,7 @@ use crate::{Error, Result};
 /// All `(source index, target index)` pairs with `‖T·s − t‖ ≤ radius`, source index
 /// ascending and, per source point, targets closest first (ties by index).
 ///
-/// `radius` [m]; the points are the voxels' representative positions [m]. Fails on
+/// `radius` \[m\]; the points are the voxels' representative positions \[m\]. Fails on
 /// non-finite points or a non-positive radius.
 pub fn positive_pairs(
     source: &[[f32; 3]],

@@ -31,10 +31,10 @@ use apr_cloud::PointCloud;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "snake_case")]
 pub enum NormalOrientation {
-    /// Flip each normal so that it points towards `viewpoint` [m] (PCL's
+    /// Flip each normal so that it points towards `viewpoint` \[m\] (PCL's
     /// `flipNormalTowardsViewpoint`; for a LiDAR scan in its own frame, the origin).
     TowardsViewpoint {
-        /// The viewpoint [m], in the cloud's frame.
+        /// The viewpoint \[m\], in the cloud's frame.
         viewpoint: [f32; 3],
     },
     /// Keep the eigen-solver's sign (Open3D's behaviour when a cloud has no prior normals).
@@ -45,10 +45,10 @@ pub enum NormalOrientation {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NormalConfig {
-    /// Search radius [m]. Default 0.6 = 2 × voxel (0.3 m), the Open3D FPFH-baseline recipe as
+    /// Search radius \[m\]. Default 0.6 = 2 × voxel (0.3 m), the Open3D FPFH-baseline recipe as
     /// `../shared/peers/bench_o3d_reg.py` runs it.
     pub radius: f32,
-    /// At most this many nearest neighbours within `radius` [count]. Default 30 (same source).
+    /// At most this many nearest neighbours within `radius` \[count\]. Default 30 (same source).
     pub max_nn: usize,
     /// Sign convention. Default: unoriented (the eigen-solver's sign, as Open3D), which gave
     /// twice the correct FPFH matches of sensor-facing normals on the peers' pairs.
@@ -69,10 +69,10 @@ impl Default for NormalConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FpfhConfig {
-    /// Search radius [m]. Default 1.5 = 5 × voxel (0.3 m), the Open3D FPFH-baseline recipe
+    /// Search radius \[m\]. Default 1.5 = 5 × voxel (0.3 m), the Open3D FPFH-baseline recipe
     /// (`../shared/peers/bench_o3d_reg.py`, Open3D's global-registration tutorial).
     pub radius: f32,
-    /// At most this many nearest neighbours within `radius` [count]. Default 100 (same source).
+    /// At most this many nearest neighbours within `radius` \[count\]. Default 100 (same source).
     pub max_nn: usize,
 }
 

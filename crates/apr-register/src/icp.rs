@@ -43,28 +43,28 @@ pub enum RobustKernel {
     L2,
     /// `w = 1` for `|r| ≤ k`, else `k / |r|`.
     Huber {
-        /// Threshold [m].
+        /// Threshold \[m\].
         k: f64,
     },
     /// `w = 1 / (1 + (r / k)²)`.
     Cauchy {
-        /// Scale [m].
+        /// Scale \[m\].
         k: f64,
     },
     /// `w = k / (k + r²)²` (Geman–McClure).
     GemanMcClure {
-        /// Scale [m²].
+        /// Scale \[m²\].
         k: f64,
     },
     /// `w = (1 − (r / k)²)²` for `|r| ≤ k`, else 0.
     Tukey {
-        /// Cut-off [m].
+        /// Cut-off \[m\].
         k: f64,
     },
 }
 
 impl RobustKernel {
-    /// The weight of residual `r` [m].
+    /// The weight of residual `r` \[m\].
     pub fn weight(&self, r: f64) -> f64 {
         match *self {
             RobustKernel::L2 => 1.0,
@@ -104,17 +104,17 @@ impl RobustKernel {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IcpConfig {
-    /// Pairs farther apart than this are ignored [m]. Default 0.6 (2 × voxel).
+    /// Pairs farther apart than this are ignored \[m\]. Default 0.6 (2 × voxel).
     pub max_correspondence_distance: f64,
     /// Error metric. Default point-to-plane.
     pub method: IcpMethod,
     /// Robust kernel. Default none (L2), as Open3D.
     pub kernel: RobustKernel,
-    /// Stop when the inlier ratio changes by less than this [ratio]. Default 1e-6.
+    /// Stop when the inlier ratio changes by less than this \[ratio\]. Default 1e-6.
     pub relative_fitness: f64,
-    /// … and the inlier RMSE by less than this [m]. Default 1e-6.
+    /// … and the inlier RMSE by less than this \[m\]. Default 1e-6.
     pub relative_rmse: f64,
-    /// Update cap [count], at least 1. Default 50.
+    /// Update cap \[count\], at least 1. Default 50.
     pub max_iterations: usize,
 }
 
@@ -187,7 +187,7 @@ fn pair_up(
 }
 
 /// How well `target_from_source` aligns `source` to `target`: every source point paired with
-/// its nearest target point, inliers closer than `max_correspondence_distance` [m] (Open3D's
+/// its nearest target point, inliers closer than `max_correspondence_distance` \[m\] (Open3D's
 /// `evaluate_registration`).
 pub fn evaluate_registration(
     source: &[[f32; 3]],

@@ -28,9 +28,9 @@ use apr_cloud::Pose;
 /// Rotation and translation error of one estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PoseError {
-    /// Relative rotation error [deg].
+    /// Relative rotation error \[deg\].
     pub rre_deg: f64,
-    /// Relative translation error [m].
+    /// Relative translation error \[m\].
     pub rte_m: f64,
 }
 
@@ -42,14 +42,14 @@ impl PoseError {
     };
 }
 
-/// RRE [deg] between two rotation matrices; `estimate` is projected onto SO(3) first.
+/// RRE \[deg\] between two rotation matrices; `estimate` is projected onto SO(3) first.
 pub fn rre_deg_of_matrices(estimate: &Matrix3<f64>, truth: &Matrix3<f64>) -> f64 {
     let r = apr_cloud::project_to_so3(estimate);
     let c = ((truth.transpose() * r).trace() - 1.0) / 2.0;
     c.clamp(-1.0, 1.0).acos().to_degrees()
 }
 
-/// RRE [deg] of an estimated pose against the ground truth.
+/// RRE \[deg\] of an estimated pose against the ground truth.
 pub fn rre_deg(estimate: &Pose, truth: &Pose) -> f64 {
     rre_deg_of_matrices(
         estimate.rotation.to_rotation_matrix().matrix(),
@@ -57,7 +57,7 @@ pub fn rre_deg(estimate: &Pose, truth: &Pose) -> f64 {
     )
 }
 
-/// RTE [m] of an estimated pose against the ground truth.
+/// RTE \[m\] of an estimated pose against the ground truth.
 pub fn rte_m(estimate: &Pose, truth: &Pose) -> f64 {
     (estimate.translation.vector - truth.translation.vector).norm()
 }
@@ -74,9 +74,9 @@ pub fn pose_error(estimate: &Pose, truth: &Pose) -> PoseError {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SuccessCriterion {
-    /// Rotation threshold [deg].
+    /// Rotation threshold \[deg\].
     pub max_rre_deg: f64,
-    /// Translation threshold [m].
+    /// Translation threshold \[m\].
     pub max_rte_m: f64,
 }
 
@@ -131,17 +131,17 @@ pub struct RecallSummary {
     pub num_successful: usize,
     /// `num_successful / num_pairs` [0–1] (0 for no pairs).
     pub recall: f64,
-    /// Mean RRE over the successful pairs [deg] (the paper's tables).
+    /// Mean RRE over the successful pairs \[deg\] (the paper's tables).
     pub mean_rre_deg_successful: Option<f64>,
-    /// Mean RTE over the successful pairs [m] (the paper's tables).
+    /// Mean RTE over the successful pairs \[m\] (the paper's tables).
     pub mean_rte_m_successful: Option<f64>,
-    /// Median RRE over the successful pairs [deg] (the peers' tables).
+    /// Median RRE over the successful pairs \[deg\] (the peers' tables).
     pub median_rre_deg_successful: Option<f64>,
-    /// Median RTE over the successful pairs [m] (the peers' tables).
+    /// Median RTE over the successful pairs \[m\] (the peers' tables).
     pub median_rte_m_successful: Option<f64>,
-    /// Mean RRE over the pairs with RRE below the rotation threshold [deg] (reference code).
+    /// Mean RRE over the pairs with RRE below the rotation threshold \[deg\] (reference code).
     pub mean_rre_deg_under_threshold: Option<f64>,
-    /// Mean RTE over the pairs with RTE below the translation threshold [m] (reference code).
+    /// Mean RTE over the pairs with RTE below the translation threshold \[m\] (reference code).
     pub mean_rte_m_under_threshold: Option<f64>,
 }
 

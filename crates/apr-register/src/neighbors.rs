@@ -27,7 +27,7 @@ pub(crate) struct NeighborLists {
 }
 
 impl NeighborLists {
-    /// Neighbour indices and squared distances [m²] of point `i`.
+    /// Neighbour indices and squared distances \[m²\] of point `i`.
     #[inline]
     pub fn of(&self, i: usize) -> (&[u32], &[f32]) {
         let r = self.offsets[i]..self.offsets[i + 1];

@@ -31,7 +31,7 @@ pub enum Downsample {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FpfhRegistrationConfig {
-    /// Voxel edge [m]. Default 0.3 (every KITTI experiment of the paper).
+    /// Voxel edge \[m\]. Default 0.3 (every KITTI experiment of the paper).
     pub voxel_size: f32,
     /// Downsampling flavour. Default centroid (Open3D).
     pub downsample: Downsample,

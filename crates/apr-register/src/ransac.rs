@@ -51,7 +51,7 @@ pub enum RansacCriteria {
     /// are scored by geometric overlap, and the run stops after `max_validation` of them
     /// passed the checkers.
     MaxValidation {
-        /// Scored hypotheses before stopping [count].
+        /// Scored hypotheses before stopping \[count\].
         max_validation: usize,
     },
 }
@@ -62,16 +62,16 @@ pub enum RansacCriteria {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RansacConfig {
-    /// Inlier threshold [m]: a correspondence is an inlier when `‖T s − t‖` is below it.
+    /// Inlier threshold \[m\]: a correspondence is an inlier when `‖T s − t‖` is below it.
     /// Default 0.3 (1 × voxel, §5.13).
     pub max_correspondence_distance: f64,
-    /// Correspondences per hypothesis [count], at least 3. Default 4 (§5.13).
+    /// Correspondences per hypothesis \[count\], at least 3. Default 4 (§5.13).
     pub ransac_n: usize,
     /// EdgeLength checker similarity [0–1]; `None` disables it. Default 0.9 (§5.13).
     pub edge_length_similarity: Option<f64>,
-    /// Distance checker threshold [m]; `None` disables it. Default 0.3 (§5.13).
+    /// Distance checker threshold \[m\]; `None` disables it. Default 0.3 (§5.13).
     pub distance_threshold: Option<f64>,
-    /// Iteration cap [count]. Default 4 000 000 (§5.13).
+    /// Iteration cap \[count\]. Default 4 000 000 (§5.13).
     pub max_iterations: usize,
     /// Stopping rule. Default confidence 1.0 (APR's 10 000, clamped by Open3D ≥ 0.12).
     pub criteria: RansacCriteria,
@@ -379,7 +379,7 @@ struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
-    /// Scores a pose: (inliers, RMSE [m]) under the run's semantics.
+    /// Scores a pose: (inliers, RMSE \[m\]) under the run's semantics.
     fn score(&self, pose: &Pose) -> (usize, f64) {
         let thr = self.cfg.max_correspondence_distance;
         match &self.target_tree {
@@ -668,7 +668,7 @@ pub fn ransac_from_correspondences(
     })
 }
 
-/// Inlier positions and RMSE [m] of a pose over correspondences, in `f64`.
+/// Inlier positions and RMSE \[m\] of a pose over correspondences, in `f64`.
 fn evaluate_correspondences(
     source: &[[f32; 3]],
     target: &[[f32; 3]],

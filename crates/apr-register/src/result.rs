@@ -18,7 +18,7 @@ pub struct Registration {
     pub num_inliers: usize,
     /// `num_inliers / num_correspondences` (0 when there are none).
     pub inlier_ratio: f64,
-    /// Root mean square of `‖T s − t‖` over the inliers [m] (0 when there are none).
+    /// Root mean square of `‖T s − t‖` over the inliers \[m\] (0 when there are none).
     pub inlier_rmse: f64,
     /// RANSAC: hypotheses drawn; ICP: iterations run (pose updates).
     pub num_iterations: usize,
@@ -38,7 +38,7 @@ pub struct Evaluation {
     pub num_inliers: usize,
     /// `num_inliers / num_points` (Open3D's ICP `fitness`; 0 for an empty source).
     pub inlier_ratio: f64,
-    /// Root mean square distance over the inliers [m] (0 when there are none).
+    /// Root mean square distance over the inliers \[m\] (0 when there are none).
     pub inlier_rmse: f64,
 }
 

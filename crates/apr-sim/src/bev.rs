@@ -26,18 +26,18 @@ pub enum ColorMode {
 /// Rendering options.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BevOptions {
-    /// Ground size of one pixel [m].
+    /// Ground size of one pixel \[m\].
     pub resolution: f64,
-    /// Largest image side [pixels]; the resolution is coarsened to respect it.
+    /// Largest image side \[pixels\]; the resolution is coarsened to respect it.
     pub max_pixels: u32,
     /// Point colours.
     pub color: ColorMode,
-    /// Border around the clouds' extent [m].
+    /// Border around the clouds' extent \[m\].
     pub margin: f64,
     /// Draw a cross at the origin of every pose.
     pub mark_poses: bool,
     /// Points higher than this above the lowest 2 % are left out, e.g. to see under tree
-    /// crowns [m]; `None` keeps all.
+    /// crowns \[m\]; `None` keeps all.
     pub max_height: Option<f64>,
 }
 
@@ -58,11 +58,11 @@ impl Default for BevOptions {
 /// An RGB image, row-major from the top row, 3 bytes per pixel.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BevImage {
-    /// Width [pixels].
+    /// Width \[pixels\].
     pub width: u32,
-    /// Height [pixels].
+    /// Height \[pixels\].
     pub height: u32,
-    /// Ground size of a pixel actually used [m].
+    /// Ground size of a pixel actually used \[m\].
     pub resolution: f64,
     /// Pixel data.
     pub rgb: Vec<u8>,

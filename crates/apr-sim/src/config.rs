@@ -79,9 +79,9 @@ impl SimConfig {
 pub struct BeamBlock {
     /// Number of lasers in the block.
     pub num_beams: usize,
-    /// Elevation of the top laser [deg] (positive up).
+    /// Elevation of the top laser \[deg\] (positive up).
     pub upper_deg: f64,
-    /// Elevation of the bottom laser [deg].
+    /// Elevation of the bottom laser \[deg\].
     pub lower_deg: f64,
 }
 
@@ -93,30 +93,30 @@ pub struct SensorConfig {
     pub name: String,
     /// Laser blocks, top to bottom; ring 0 is the top laser of the first block.
     pub beam_blocks: Vec<BeamBlock>,
-    /// Firings per revolution (azimuth steps) [1].
+    /// Firings per revolution (azimuth steps) \[1\].
     pub num_columns: usize,
-    /// Maximum range [m].
+    /// Maximum range \[m\].
     pub max_range: f64,
-    /// Minimum range; closer returns are discarded [m].
+    /// Minimum range; closer returns are discarded \[m\].
     pub min_range: f64,
-    /// Height of the optical centre above the ground under the car [m].
+    /// Height of the optical centre above the ground under the car \[m\].
     pub mount_height: f64,
-    /// Time between written frames [s] (0.1 for KITTI; 0.5 for nuScenes keyframes).
+    /// Time between written frames \[s\] (0.1 for KITTI; 0.5 for nuScenes keyframes).
     pub frame_interval: f64,
-    /// Standard deviation of the Gaussian range noise [m].
+    /// Standard deviation of the Gaussian range noise \[m\].
     pub range_noise_std: f64,
-    /// Probability that a return is lost regardless of its strength [1].
+    /// Probability that a return is lost regardless of its strength \[1\].
     pub dropout_probability: f64,
     /// Range at which a Lambertian target of reflectivity 0.1, hit head-on, is detected with
-    /// probability 1 − 1/e [m]. Returns weaken as reflectivity · cos(incidence) / range², so
+    /// probability 1 − 1/e \[m\]. Returns weaken as reflectivity · cos(incidence) / range², so
     /// dark, distant and grazing surfaces drop out (datasheet: 50 m for the HDL-64E).
     pub dark_target_range: f64,
-    /// Relative standard deviation of the intensity [1].
+    /// Relative standard deviation of the intensity \[1\].
     pub intensity_noise_std: f64,
     /// Intensity of a perfect reflector: 1 for KITTI's reflectance in [0, 1], 255 for
-    /// nuScenes' [0, 255] [1].
+    /// nuScenes' [0, 255] \[1\].
     pub intensity_scale: f64,
-    /// Mean depth of a return inside a porous volume (tree crowns, hedges) [m].
+    /// Mean depth of a return inside a porous volume (tree crowns, hedges) \[m\].
     pub vegetation_penetration: f64,
     /// The ego car as boxes in the LiDAR frame; rays that hit one are dropped, so the car's
     /// own points never appear and it shadows the steepest lasers front and back.
@@ -127,9 +127,9 @@ pub struct SensorConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EgoBox {
-    /// Lower corner [m].
+    /// Lower corner \[m\].
     pub min: [f64; 3],
-    /// Upper corner [m].
+    /// Upper corner \[m\].
     pub max: [f64; 3],
 }
 
@@ -231,7 +231,7 @@ impl SensorConfig {
         self.beam_blocks.iter().map(|b| b.num_beams).sum()
     }
 
-    /// Laser elevations top to bottom [deg].
+    /// Laser elevations top to bottom \[deg\].
     pub fn elevations_deg(&self) -> Vec<f64> {
         let mut out = Vec::with_capacity(self.num_beams());
         for b in &self.beam_blocks {
@@ -313,72 +313,72 @@ impl SensorConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct WorldConfig {
-    /// Blocks of the street grid along x and y [1].
+    /// Blocks of the street grid along x and y \[1\].
     pub num_blocks: [usize; 2],
-    /// Block size (junction spacing) [m].
+    /// Block size (junction spacing) \[m\].
     pub block_size: [f64; 2],
-    /// Random displacement of each junction from the regular grid [m].
+    /// Random displacement of each junction from the regular grid \[m\].
     pub junction_jitter: f64,
-    /// Probability that a street between two junctions is curved [1].
+    /// Probability that a street between two junctions is curved \[1\].
     pub curved_street_probability: f64,
-    /// Sideways bulge of a curved street's midpoint, as a fraction of its length [1].
+    /// Sideways bulge of a curved street's midpoint, as a fraction of its length \[1\].
     pub curve_bulge: [f64; 2],
     /// Probability that a street of the grid is left out (T-junctions), as long as every
-    /// junction keeps two streets and the network stays connected [1].
+    /// junction keeps two streets and the network stays connected \[1\].
     pub street_removal_probability: f64,
-    /// Half the carriageway width, kerb to kerb [m].
+    /// Half the carriageway width, kerb to kerb \[m\].
     pub road_half_width: [f64; 2],
-    /// Sidewalk width [m].
+    /// Sidewalk width \[m\].
     pub sidewalk_width: [f64; 2],
-    /// Kerb height: sidewalk surface above the road [m].
+    /// Kerb height: sidewalk surface above the road \[m\].
     pub kerb_height: [f64; 2],
     /// Cross-fall of the carriageway, from the crown on its centreline down to the kerbs, so
-    /// that rain drains to the gutters [1] (0.025 = 2.5 %, the usual urban value). The ego car
+    /// that rain drains to the gutters \[1\] (0.025 = 2.5 %, the usual urban value). The ego car
     /// rolls with it, and the far side of the street lies lower than the near side.
     pub road_camber: f64,
-    /// Streets at least this wide (half width) get kerbside parking on both sides [m]; the
+    /// Streets at least this wide (half width) get kerbside parking on both sides \[m\]; the
     /// ego lane (`lane_offset` right of the centreline) must keep clear of the parked cars.
     pub parking_min_half_width: f64,
-    /// Probability that a parking slot holds a car [1].
+    /// Probability that a parking slot holds a car \[1\].
     pub parked_car_probability: f64,
     /// Share of LiDAR rays a car window lets through (clear glass passes most near-infrared
-    /// light; the rest is returned by the pane) [1].
+    /// light; the rest is returned by the pane) \[1\].
     pub window_transmission: f64,
-    /// Width of a lot along the street [m].
+    /// Width of a lot along the street \[m\].
     pub lot_width: [f64; 2],
-    /// Probability that a lot holds a building (otherwise a garden or open ground) [1].
+    /// Probability that a lot holds a building (otherwise a garden or open ground) \[1\].
     pub building_probability: f64,
-    /// Distance from the sidewalk's outer edge to a building's front [m].
+    /// Distance from the sidewalk's outer edge to a building's front \[m\].
     pub building_setback: [f64; 2],
-    /// Building depth, perpendicular to the street [m].
+    /// Building depth, perpendicular to the street \[m\].
     pub building_depth: [f64; 2],
-    /// Building wall height [m].
+    /// Building wall height \[m\].
     pub building_height: [f64; 2],
-    /// Probability that a lot is fenced, walled or hedged along the sidewalk [1].
+    /// Probability that a lot is fenced, walled or hedged along the sidewalk \[1\].
     pub lot_boundary_probability: f64,
-    /// Bushes per lot, front yard and garden together (drawn uniformly up to this) [1].
+    /// Bushes per lot, front yard and garden together (drawn uniformly up to this) \[1\].
     pub max_bushes_per_lot: usize,
-    /// Spacing of street trees along a sidewalk [m].
+    /// Spacing of street trees along a sidewalk \[m\].
     pub street_tree_spacing: [f64; 2],
-    /// Probability that a street-tree slot holds a tree [1].
+    /// Probability that a street-tree slot holds a tree \[1\].
     pub street_tree_probability: f64,
-    /// Crown radius of trees [m].
+    /// Crown radius of trees \[m\].
     pub crown_radius: [f64; 2],
-    /// Spacing of street lights along a sidewalk [m].
+    /// Spacing of street lights along a sidewalk \[m\].
     pub pole_spacing: [f64; 2],
     /// Trees per square metre in the countryside around the town [1/m²].
     pub outskirts_tree_density: f64,
-    /// Width of the countryside band around the town [m].
+    /// Width of the countryside band around the town \[m\].
     pub outskirts_width: f64,
-    /// Largest terrain grade of the large-scale tilt [1] (0.03 = 3 %).
+    /// Largest terrain grade of the large-scale tilt \[1\] (0.03 = 3 %).
     pub terrain_grade: f64,
-    /// Amplitude of the terrain undulation [m].
+    /// Amplitude of the terrain undulation \[m\].
     pub terrain_undulation: f64,
-    /// Wavelengths of the undulation's waves [m].
+    /// Wavelengths of the undulation's waves \[m\].
     pub terrain_wavelength: [f64; 2],
-    /// Standard deviation of the small bumps of the ground off the road [m].
+    /// Standard deviation of the small bumps of the ground off the road \[m\].
     pub terrain_roughness: f64,
-    /// Spacing of the terrain heightfield's vertices [m].
+    /// Spacing of the terrain heightfield's vertices \[m\].
     pub terrain_cell: f64,
 }
 
@@ -541,13 +541,13 @@ pub struct TrajectoryConfig {
     pub max_acceleration: f64,
     /// Largest braking deceleration [m/s²].
     pub max_deceleration: f64,
-    /// Probability of a full stop before a junction [1].
+    /// Probability of a full stop before a junction \[1\].
     pub stop_probability: f64,
-    /// Duration of a stop [s].
+    /// Duration of a stop \[s\].
     pub stop_duration: [f64; 2],
-    /// Probability of turning at a junction where going straight is possible [1].
+    /// Probability of turning at a junction where going straight is possible \[1\].
     pub turn_probability: f64,
-    /// Distance of the lane centre right of the street's centreline [m].
+    /// Distance of the lane centre right of the street's centreline \[m\].
     pub lane_offset: f64,
 }
 
@@ -596,7 +596,7 @@ impl TrajectoryConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrafficConfig {
-    /// Number of moving cars [1].
+    /// Number of moving cars \[1\].
     pub num_moving_cars: usize,
     /// Their cruise speed [m/s].
     pub speed: [f64; 2],

@@ -6,7 +6,7 @@
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::{Pose as GPose, Vector as GVec};
 
-/// A point or vector of the ground plane [m].
+/// A point or vector of the ground plane \[m\].
 pub(crate) type V2 = [f64; 2];
 
 pub(crate) fn add(a: V2, b: V2) -> V2 {
@@ -198,7 +198,7 @@ pub(crate) fn cubic_bezier(p0: V2, c0: V2, c1: V2, p1: V2, n: usize) -> Vec<V2> 
 }
 
 /// A pose from yaw (about z), pitch (about y) and roll (about x), applied as
-/// `Rz(yaw)·Ry(pitch)·Rx(roll)` [rad], and a translation [m].
+/// `Rz(yaw)·Ry(pitch)·Rx(roll)` \[rad\], and a translation \[m\].
 pub(crate) fn pose_ypr(t: [f64; 3], yaw: f64, pitch: f64, roll: f64) -> Isometry3<f64> {
     let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
         * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), pitch)

@@ -182,7 +182,7 @@ pub fn calib_text(tr: &Pose) -> String {
     s
 }
 
-/// The text of a `times.txt` (one timestamp [s] per line, `%e` as KITTI).
+/// The text of a `times.txt` (one timestamp \[s\] per line, `%e` as KITTI).
 pub fn times_text(times: &[f64]) -> String {
     let mut s = String::new();
     for t in times {

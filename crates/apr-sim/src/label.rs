@@ -94,7 +94,7 @@ impl Class {
         }
     }
 
-    /// Diffuse reflectivity of the class's material [1], the intensity of a return at normal
+    /// Diffuse reflectivity of the class's material \[1\], the intensity of a return at normal
     /// incidence. Chosen so that simulated mean intensities per class come close to those of
     /// KITTI sequence 00 (road 0.21, sidewalk 0.30, vegetation 0.33, building 0.43, car 0.15).
     /// Objects vary around this value (see the world generator).

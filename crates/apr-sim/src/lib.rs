@@ -40,13 +40,13 @@
 //! # KITTI odometry layout ([`output::write_kitti_sequence`], `apr synth --sensor hdl64`)
 //! ```text
 //! DIR/sequences/NN/velodyne/%06d.bin   f32 LE x, y, z, intensity per point, LiDAR frame
-//!                                      (x forward, y left, z up [m]); intensity in [0, 1]
+//!                                      (x forward, y left, z up \[m\]); intensity in [0, 1]
 //! DIR/sequences/NN/labels/%06d.label   u32 LE per point: class id | instance id << 16
 //! DIR/sequences/NN/poses.txt           camera-0 poses P(i), relative to frame 0 (P(0) = I),
 //!                                      12 numbers per line (row-major 3 × 4), 17 digits
 //! DIR/sequences/NN/calib.txt           P0..P3 and Tr (velodyne → camera 0) of KITTI 00, Tr's
 //!                                      rotation exactly orthonormal
-//! DIR/sequences/NN/times.txt           frame time [s], one per line (i × 0.1 for HDL-64E)
+//! DIR/sequences/NN/times.txt           frame time \[s\], one per line (i × 0.1 for HDL-64E)
 //! DIR/sequences/NN/sim.toml            seed, config, world_from_first_lidar (provenance)
 //! DIR/poses/NN.txt                     a copy of poses.txt (the official KITTI location)
 //! ```
@@ -63,7 +63,7 @@
 //! DIR/SPLIT/sequences/LOG/poses.npy          NumPy '<f8' array (N, 4, 4): world_from_lidar of
 //!                                            every frame in the town's world frame
 //! DIR/SPLIT/sequences/LOG/labels/%06d.label  as above (an extra: nuScenes has no such file)
-//! DIR/SPLIT/sequences/LOG/times.txt          frame time [s] (extra)
+//! DIR/SPLIT/sequences/LOG/times.txt          frame time \[s\] (extra)
 //! DIR/SPLIT/sequences/LOG/sim.toml           provenance (extra)
 //! ```
 //! APR's relative pose between frames is `poses[j]⁻¹ · poses[i]` (frame i → frame j).

@@ -20,23 +20,23 @@ use crate::terrain::Terrain;
 /// top) and four wheels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct CarBody {
-    /// Overall length [m].
+    /// Overall length \[m\].
     pub length: f64,
-    /// Overall width [m].
+    /// Overall width \[m\].
     pub width: f64,
-    /// Height of the lower body's bottom above the ground [m].
+    /// Height of the lower body's bottom above the ground \[m\].
     pub body_bottom: f64,
-    /// Height of the lower body's top (the belt line) [m].
+    /// Height of the lower body's top (the belt line) \[m\].
     pub body_top: f64,
-    /// Cabin length [m].
+    /// Cabin length \[m\].
     pub cabin_length: f64,
-    /// Cabin centre ahead of the car's centre [m] (negative: towards the back).
+    /// Cabin centre ahead of the car's centre \[m\] (negative: towards the back).
     pub cabin_offset: f64,
-    /// Roof height [m].
+    /// Roof height \[m\].
     pub cabin_top: f64,
-    /// Cabin width [m].
+    /// Cabin width \[m\].
     pub cabin_width: f64,
-    /// Wheel radius [m].
+    /// Wheel radius \[m\].
     pub wheel_radius: f64,
 }
 
@@ -163,8 +163,8 @@ impl CarBody {
     }
 }
 
-/// The pose of a vehicle standing at `(x, y)` with heading `yaw` [rad]: on the ground, pitched
-/// and rolled by the heights under its four wheels (`wheelbase` × `track` apart) [m].
+/// The pose of a vehicle standing at `(x, y)` with heading `yaw` \[rad\]: on the ground, pitched
+/// and rolled by the heights under its four wheels (`wheelbase` × `track` apart) \[m\].
 pub(crate) fn vehicle_pose(
     terrain: &Terrain,
     x: f64,
@@ -437,17 +437,17 @@ pub(crate) fn traffic_sign(terrain: &Terrain, p: V2, facing: V2, out: &mut Vec<P
 /// optional set-back top storey.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct BuildingShape {
-    /// Width along the street [m].
+    /// Width along the street \[m\].
     pub width: f64,
-    /// Depth perpendicular to the street [m].
+    /// Depth perpendicular to the street \[m\].
     pub depth: f64,
-    /// Wall height [m].
+    /// Wall height \[m\].
     pub height: f64,
-    /// Front wing: (width fraction, depth [m], height fraction, +1 / −1 for the end).
+    /// Front wing: (width fraction, depth \[m\], height fraction, +1 / −1 for the end).
     pub wing: Option<(f64, f64, f64, f64)>,
     /// Gable roof along the street.
     pub gable: bool,
-    /// Set-back top storey height [m].
+    /// Set-back top storey height \[m\].
     pub top: Option<f64>,
 }
 

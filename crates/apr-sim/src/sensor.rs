@@ -294,7 +294,7 @@ fn hits_box(d: [f64; 3], lo: [f64; 3], hi: [f64; 3], max_t: f64) -> bool {
     t0 <= t1
 }
 
-/// The LiDAR-frame unit direction of an elevation and azimuth [rad].
+/// The LiDAR-frame unit direction of an elevation and azimuth \[rad\].
 pub fn direction(elevation: f64, azimuth: f64) -> Vector3<f64> {
     Vector3::new(
         elevation.cos() * azimuth.cos(),

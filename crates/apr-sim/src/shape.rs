@@ -28,7 +28,7 @@ pub(crate) struct Primitive {
     /// World from local.
     pub pose: GPose,
     pub class: Class,
-    /// Diffuse reflectivity [1].
+    /// Diffuse reflectivity \[1\].
     pub reflectivity: f32,
     /// Instance id written into the label's upper 16 bits (0 for stuff classes).
     pub instance: u16,
@@ -43,7 +43,7 @@ pub(crate) struct Primitive {
 pub(crate) struct Passage {
     /// Local axis of the face the ray enters through (0 = x, 1 = y, 2 = z).
     pub entry_axis: usize,
-    /// Distance along the ray to the exit [m].
+    /// Distance along the ray to the exit \[m\].
     pub t_exit: f32,
     /// Local axis of the face the ray leaves through.
     pub exit_axis: usize,
@@ -198,7 +198,7 @@ impl Primitive {
         })
     }
 
-    /// Distance from `p` to the primitive's surface [m] (also from inside).
+    /// Distance from `p` to the primitive's surface \[m\] (also from inside).
     pub(crate) fn surface_distance(&self, p: GVec) -> f32 {
         match &self.shape {
             // Non-solid distances are negative inside.

@@ -124,7 +124,7 @@ impl Simulation {
         &self.sensor
     }
 
-    /// Timestamp of every frame [s] (`frame · frame_interval`).
+    /// Timestamp of every frame \[s\] (`frame · frame_interval`).
     pub fn times(&self) -> &[f64] {
         &self.times
     }

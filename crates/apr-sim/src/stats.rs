@@ -4,10 +4,10 @@
 //! 40–80 m (points beyond 80 m fall in no bin); and the fraction of points more than 1.4 m
 //! below the sensor (`z < −1.4`), which for a sensor 1.73 m up is essentially the ground.
 
-/// Upper edges of the horizontal-range bins [m]; the first bin starts at 0.
+/// Upper edges of the horizontal-range bins \[m\]; the first bin starts at 0.
 pub const RANGE_EDGES: [f64; 5] = [5.0, 10.0, 20.0, 40.0, 80.0];
 
-/// Height below the sensor that counts as low (ground) [m].
+/// Height below the sensor that counts as low (ground) \[m\].
 pub const LOW_DEPTH: f64 = 1.4;
 
 /// Statistics of one frame or the mean over frames.

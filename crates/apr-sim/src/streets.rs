@@ -19,19 +19,19 @@ pub(crate) struct Street {
     pub b: usize,
     /// Centreline from `a` to `b`.
     pub line: Polyline,
-    /// Half the carriageway width [m].
+    /// Half the carriageway width \[m\].
     pub half_width: f64,
-    /// Sidewalk width [m].
+    /// Sidewalk width \[m\].
     pub sidewalk_width: f64,
-    /// Kerb height [m].
+    /// Kerb height \[m\].
     pub kerb_height: f64,
     /// Whether both kerbsides have a parking strip.
     pub parking: bool,
-    /// Asphalt brightness relative to the class's reflectivity [1].
+    /// Asphalt brightness relative to the class's reflectivity \[1\].
     pub asphalt: f32,
 }
 
-/// Width of a kerbside parking strip [m].
+/// Width of a kerbside parking strip \[m\].
 pub(crate) const PARKING_WIDTH: f64 = 2.2;
 
 /// Junctions and streets.
@@ -41,7 +41,7 @@ pub(crate) struct Network {
     /// Per junction: the streets that meet there, with `true` where the street leaves the
     /// junction in its own direction (the junction is its `a`).
     pub adjacency: Vec<Vec<(usize, bool)>>,
-    /// Per junction: distance from its centre where lanes end and turns begin [m].
+    /// Per junction: distance from its centre where lanes end and turns begin \[m\].
     pub clearance: Vec<f64>,
 }
 
@@ -209,10 +209,10 @@ fn connected(num_nodes: usize, edges: &[(usize, usize)], alive: &[bool]) -> bool
 /// One cell of the [`RoadMap`].
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct RoadCell {
-    /// Distance outside the nearest carriageway's kerb line [m]: negative on the road,
+    /// Distance outside the nearest carriageway's kerb line \[m\]: negative on the road,
     /// `INFINITY` farther than the map's reach from every street.
     pub margin: f32,
-    /// Signed distance from that street's centreline, positive on its left [m].
+    /// Signed distance from that street's centreline, positive on its left \[m\].
     pub offset: f32,
     /// That street's index (`u16::MAX` where `margin` is infinite).
     pub street: u16,

@@ -17,7 +17,7 @@ use crate::sectors::{SECTORS, for_each_sector, sector_span};
 
 /// Cells per tile side of the coarse level.
 const TILE: usize = 8;
-/// Radial width of a [`Horizon`] band [m].
+/// Radial width of a [`Horizon`] band \[m\].
 const BAND: f32 = 2.0;
 
 /// The ground as seen from one viewpoint: per azimuth sector and per 2 m band of horizontal
@@ -85,7 +85,7 @@ impl Side {
 }
 
 impl Terrain {
-    /// A heightfield of `nx × ny` cells of side `cell` [m] whose vertex `(i, j)` lies at
+    /// A heightfield of `nx × ny` cells of side `cell` \[m\] whose vertex `(i, j)` lies at
     /// `(x0 + i·cell, y0 + j·cell, heights[j·(nx+1) + i])`.
     pub(crate) fn new(x0: f32, y0: f32, cell: f32, nx: usize, ny: usize, h: Vec<f32>) -> Terrain {
         assert_eq!(h.len(), (nx + 1) * (ny + 1), "heightfield size");
@@ -142,7 +142,7 @@ impl Terrain {
         }
     }
 
-    /// The horizon of `origin` up to `range` [m] of horizontal distance.
+    /// The horizon of `origin` up to `range` \[m\] of horizontal distance.
     pub(crate) fn horizon(&self, origin: [f32; 3], range: f32) -> Horizon {
         let num_bands = (range / BAND).ceil() as usize + 1;
         let reach = range + self.cell;
@@ -288,7 +288,7 @@ impl Terrain {
         t_leave.min(t_below)
     }
 
-    /// The vertex heights' range [m].
+    /// The vertex heights' range \[m\].
     #[cfg(test)]
     pub(crate) fn height_range(&self) -> (f32, f32) {
         let lo = self.h.iter().copied().fold(f32::INFINITY, f32::min);
@@ -300,7 +300,7 @@ impl Terrain {
         self.h[j * (self.nx + 1) + i]
     }
 
-    /// Ground height at `(x, y)` [m]; outside the grid, the height of the nearest border point.
+    /// Ground height at `(x, y)` \[m\]; outside the grid, the height of the nearest border point.
     pub(crate) fn height_at(&self, x: f64, y: f64) -> f64 {
         let cell = f64::from(self.cell);
         let gx = ((x - f64::from(self.x0)) / cell).clamp(0.0, self.nx as f64);
@@ -322,7 +322,7 @@ impl Terrain {
     }
 
     /// The first intersection of the ray `o + t·d` (`d` of unit length) with the ground for
-    /// `t` in `[0, t_max]`: distance [m] and upward unit normal.
+    /// `t` in `[0, t_max]`: distance \[m\] and upward unit normal.
     pub(crate) fn cast(&self, o: [f32; 3], d: [f32; 3], t_max: f32) -> Option<(f32, [f32; 3])> {
         // Nothing to hit if the ray stays above the highest vertex.
         if o[2].min(o[2] + d[2] * t_max) > self.max_height {

@@ -21,13 +21,13 @@ use crate::objects::vehicle_pose;
 use crate::streets::Network;
 use crate::terrain::Terrain;
 
-/// Spacing of the path samples [m].
+/// Spacing of the path samples \[m\].
 const STEP: f64 = 0.5;
 /// Half window of the curvature estimate [samples].
 const CURVATURE_WINDOW: usize = 8;
 /// Half window of the heading estimate [samples].
 const HEADING_WINDOW: usize = 3;
-/// Wheelbase and track of the ego car [m] (a VW Passat: 2.7 m, 1.55 m).
+/// Wheelbase and track of the ego car \[m\] (a VW Passat: 2.7 m, 1.55 m).
 const WHEELBASE: f64 = 2.7;
 const TRACK: f64 = 1.55;
 
@@ -119,17 +119,17 @@ impl Trajectory {
         }
     }
 
-    /// Time of the last path sample [s].
+    /// Time of the last path sample \[s\].
     pub(crate) fn duration(&self) -> f64 {
         self.depart.last().copied().unwrap_or(0.0)
     }
 
-    /// Path length [m].
+    /// Path length \[m\].
     pub(crate) fn length(&self) -> f64 {
         self.s.last().copied().unwrap_or(0.0)
     }
 
-    /// The state at time `t` [s] (clamped to the drive).
+    /// The state at time `t` \[s\] (clamped to the drive).
     pub(crate) fn state(&self, t: f64) -> State {
         let n = self.s.len();
         let t = t.clamp(0.0, self.duration());

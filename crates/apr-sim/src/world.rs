@@ -32,9 +32,9 @@ use crate::streets::{Network, PARKING_WIDTH, RoadCell, RoadMap};
 use crate::terrain::{Horizon, Terrain};
 use crate::{Error, Result};
 
-/// Resolution of the road and occupancy rasters [m].
+/// Resolution of the road and occupancy rasters \[m\].
 const RASTER: f64 = 0.5;
-/// Extent of the land around the street network that gets objects [m].
+/// Extent of the land around the street network that gets objects \[m\].
 const LOT_MARGIN: f64 = 45.0;
 /// Shares of fences and walls among lot boundaries (the rest are hedges).
 const FENCE_SHARE: f64 = 0.3;
@@ -42,13 +42,13 @@ const WALL_SHARE: f64 = 0.2;
 /// Rays descending faster than this (sin of −8°, about where the HDL-64E's two laser blocks
 /// meet) are cast against the ground first.
 const STEEP: f32 = 0.14;
-/// Extra terrain beyond the populated land, so that long rays still meet the ground [m].
+/// Extra terrain beyond the populated land, so that long rays still meet the ground \[m\].
 const TERRAIN_MARGIN: f64 = 100.0;
-/// Diffuse reflectivity of a car window that returns a ray [1].
+/// Diffuse reflectivity of a car window that returns a ray \[1\].
 const WINDOW_REFLECTIVITY: f32 = 0.08;
-/// Diffuse reflectivity of a car's interior seen through its windows [1].
+/// Diffuse reflectivity of a car's interior seen through its windows \[1\].
 const INTERIOR_REFLECTIVITY: f32 = 0.1;
-/// Step past a window a ray has left through, before casting on [m].
+/// Step past a window a ray has left through, before casting on \[m\].
 const PANE_STEP: f32 = 1e-3;
 
 /// Window panes a ray can pass through (the draws [`Panes`] holds).
@@ -92,13 +92,13 @@ impl Panes {
 /// What a ray hit.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Hit {
-    /// Distance along the ray [m].
+    /// Distance along the ray \[m\].
     pub distance: f32,
     /// Unit surface normal, world frame.
     pub normal: [f32; 3],
     /// Semantic class.
     pub class: Class,
-    /// Diffuse reflectivity of the surface [1].
+    /// Diffuse reflectivity of the surface \[1\].
     pub reflectivity: f32,
     /// Instance id (0 for stuff classes).
     pub instance: u16,
@@ -208,7 +208,7 @@ impl World {
         self.network.streets.len()
     }
 
-    /// Ground height at `(x, y)` [m].
+    /// Ground height at `(x, y)` \[m\].
     pub fn ground_height(&self, x: f64, y: f64) -> f64 {
         self.terrain.height_at(x, y)
     }
@@ -233,7 +233,7 @@ impl World {
     }
 
     /// The first surface along the ray from `origin` in unit direction `dir` (world frame)
-    /// within `max_range` [m]. Car windows count as opaque here; the sensor lets rays pass
+    /// within `max_range` \[m\]. Car windows count as opaque here; the sensor lets rays pass
     /// through them at random ([`crate::config::WorldConfig::window_transmission`]).
     pub fn cast(&self, origin: [f32; 3], dir: [f32; 3], max_range: f32) -> Option<Hit> {
         self.cast_with(origin, dir, max_range, &mut Panes::opaque())
@@ -266,12 +266,12 @@ impl World {
         }
     }
 
-    /// The share of rays a car window lets through [1].
+    /// The share of rays a car window lets through \[1\].
     pub(crate) fn window_transmission(&self) -> f64 {
         self.window_transmission
     }
 
-    /// The town as seen from `origin` up to `range` [m], for casting many rays from there.
+    /// The town as seen from `origin` up to `range` \[m\], for casting many rays from there.
     pub(crate) fn view(&self, origin: [f32; 3], range: f32) -> View {
         // Independent: the sector lists and the horizon are built side by side.
         let (mut view, horizon) = rayon::join(
@@ -338,7 +338,7 @@ impl World {
     }
 
     /// Distance from `p` (world frame) to the nearest surface of the town, ground included,
-    /// capped at 1 m [m]. For checking that simulated points lie on the geometry.
+    /// capped at 1 m \[m\]. For checking that simulated points lie on the geometry.
     pub fn surface_distance(&self, p: [f64; 3]) -> f64 {
         let mut best = (p[2] - self.terrain.height_at(p[0], p[1])).abs().min(1.0);
         let q = GVec::new(p[0] as f32, p[1] as f32, p[2] as f32);
@@ -506,7 +506,7 @@ const FAR_AWAY: f32 = 1e30;
 const GAP_SHRINK: f32 = 0.99999;
 
 /// Margin past the best hit at which the flat test of a ray from the view's origin stops
-/// looking at farther chunks ([`Scene::first_flat`]) [m]: hundreds of times the distance by
+/// looking at farther chunks ([`Scene::first_flat`]) \[m\]: hundreds of times the distance by
 /// which a computed hit point can lie off its primitive's box at town coordinates (about
 /// 1e-4 m within a few kilometres of the origin).
 const STOP_MARGIN: f32 = 0.05;
@@ -896,7 +896,7 @@ struct Occupancy {
 }
 
 /// An oriented rectangle on the ground: centre, unit direction of its length, half length,
-/// half width [m].
+/// half width \[m\].
 #[derive(Debug, Clone, Copy)]
 struct Footprint {
     center: V2,

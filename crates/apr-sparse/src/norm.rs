@@ -32,9 +32,9 @@ const CHUNK_ROWS: usize = 1024;
 /// Momentum and epsilon of a [`BatchNorm`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BatchNormConfig {
-    /// Weight of the batch statistic in the running average (PyTorch convention) [1].
+    /// Weight of the batch statistic in the running average (PyTorch convention) \[1\].
     pub momentum: f64,
-    /// Added to the variance before the square root [1].
+    /// Added to the variance before the square root \[1\].
     pub eps: f64,
 }
 

@@ -49,7 +49,7 @@ pub enum RotationAxis {
 pub struct AugmentationConfig {
     /// Augment training pairs at all.
     pub enabled: bool,
-    /// Full width of the rotation-angle draw, `θ = range·(u − ½)` [deg]; 0 disables rotation.
+    /// Full width of the rotation-angle draw, `θ = range·(u − ½)` \[deg\]; 0 disables rotation.
     pub rotation_range_deg: f64,
     /// Axis of the rotation.
     pub rotation_axis: RotationAxis,
@@ -59,20 +59,20 @@ pub struct AugmentationConfig {
     /// Centre each key frame (and its APC) on the key frame's mean after rotating
     /// (`t = −R·mean`, as `sample_random_trans`).
     pub center: bool,
-    /// Probability that a pair is scaled [1].
+    /// Probability that a pair is scaled \[1\].
     pub scale_probability: f64,
-    /// Lower end of the scale draw [1].
+    /// Lower end of the scale draw \[1\].
     pub min_scale: f64,
-    /// Upper end of the scale draw [1].
+    /// Upper end of the scale draw \[1\].
     pub max_scale: f64,
     /// Scale the APCs with their key frames (`false` reproduces FCGF_APR's quirk 3).
     pub scale_apc: bool,
     /// Scale the ground-truth translation with the clouds (`false` reproduces FCGF's KITTI
     /// loader and FCGF_APR's nuScenes loader).
     pub scale_translation: bool,
-    /// Probability that a key frame's input features are jittered [1].
+    /// Probability that a key frame's input features are jittered \[1\].
     pub jitter_probability: f64,
-    /// Standard deviation of the feature jitter [1].
+    /// Standard deviation of the feature jitter \[1\].
     pub jitter_std: f64,
 }
 
@@ -136,7 +136,7 @@ impl AugmentationConfig {
         Ok(())
     }
 
-    /// The half-width of the rotation-angle draw actually applied [rad].
+    /// The half-width of the rotation-angle draw actually applied \[rad\].
     pub fn effective_half_range(&self) -> f64 {
         let full_deg = if self.rotation_range_in_radians_read_as_degrees {
             self.rotation_range_deg.to_radians()

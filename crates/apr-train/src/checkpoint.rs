@@ -72,13 +72,13 @@ pub struct EpochSums {
     pub num_steps: usize,
     /// Steps skipped.
     pub num_skipped: usize,
-    /// Σ total loss over the updating steps [1].
+    /// Σ total loss over the updating steps \[1\].
     pub total: f64,
-    /// Σ metric loss [1].
+    /// Σ metric loss \[1\].
     pub metric: f64,
-    /// Σ Chamfer [m²].
+    /// Σ Chamfer \[m²\].
     pub chamfer: f64,
-    /// Σ offset L2 [m²].
+    /// Σ offset L2 \[m²\].
     pub offset_l2: f64,
 }
 

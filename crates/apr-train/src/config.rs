@@ -43,9 +43,9 @@ pub enum Method {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExperimentConfig {
-    /// Name of the run [text]: `apr train` writes `runs/<name>/`. Letters, digits, `-`, `_`, `.`.
+    /// Name of the run \[text\]: `apr train` writes `runs/<name>/`. Letters, digits, `-`, `_`, `.`.
     pub name: String,
-    /// Seed of every random stream [1]: initialisation, pair shuffling, augmentation,
+    /// Seed of every random stream \[1\]: initialisation, pair shuffling, augmentation,
     /// loss sampling and validation sampling are ChaCha8 streams derived from it
     /// (FCGF: `torch.manual_seed(0)`).
     pub seed: u64,
@@ -111,9 +111,9 @@ impl Default for ModelConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PairSelectionConfig {
-    /// Seed of the per-sequence stream of distance draws [1] (the reference: numpy seed 0).
+    /// Seed of the per-sequence stream of distance draws \[1\] (the reference: numpy seed 0).
     pub seed: u64,
-    /// Search window [frames]; `None` = the reference's `10·ψ·α`.
+    /// Search window \[frames\]; `None` = the reference's `10·ψ·α`.
     pub window_frames: Option<usize>,
     /// Where distillation starts (the reference: `min(5·ψ·α, N/2)`).
     pub start: StartFrame,
@@ -141,39 +141,39 @@ impl Default for PairSelectionConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
-    /// Dataset root [path]: KITTI odometry / SemanticKITTI (`sequences/NN/…`), the output of
+    /// Dataset root \[path\]: KITTI odometry / SemanticKITTI (`sequences/NN/…`), the output of
     /// `apr synth`, or a converted nuScenes root.
     pub root: PathBuf,
     /// Where the LiDAR poses come from (APR: SemanticKITTI poses, method-spec §5.2).
     pub pose_source: PoseSource,
-    /// Training sequences [names] (KITTI: 00–05).
+    /// Training sequences \[names\] (KITTI: 00–05).
     pub train_sequences: Vec<String>,
-    /// Validation sequences [names] (KITTI: 06–07).
+    /// Validation sequences \[names\] (KITTI: 06–07).
     pub val_sequences: Vec<String>,
     /// A pair list (`sequence,t0,t1` CSV of apr-data) used instead of distillation for
-    /// training, in every stage [path].
+    /// training, in every stage \[path\].
     pub train_pairs: Option<PathBuf>,
-    /// Likewise for validation [path].
+    /// Likewise for validation \[path\].
     pub val_pairs: Option<PathBuf>,
     /// Pair distillation settings (the distance range is each stage's).
     pub pairs: PairSelectionConfig,
-    /// Voxel edge of the key frames [m] (all KITTI experiments: 0.3).
+    /// Voxel edge of the key frames \[m\] (all KITTI experiments: 0.3).
     pub voxel_size: f32,
-    /// Keep only key-frame and APC points closer than this to the key frame's sensor [m];
+    /// Keep only key-frame and APC points closer than this to the key frame's sensor \[m\];
     /// `None` keeps all (the reference). A CPU-budget knob.
     pub max_range: Option<f32>,
-    /// A training pair with fewer positive voxel pairs is left out of its batch [pairs]
+    /// A training pair with fewer positive voxel pairs is left out of its batch \[pairs\]
     /// (FCGF raises on fewer than 1000 matches; here the pair is skipped and counted).
     pub min_positive_pairs: usize,
-    /// Pairs drawn per epoch [pairs]; `None` = all (the reference). A CPU-budget knob.
+    /// Pairs drawn per epoch \[pairs\]; `None` = all (the reference). A CPU-budget knob.
     pub max_pairs_per_epoch: Option<usize>,
     /// The aggregated point clouds (APG: ψ, α, crop, voxelization; paper §3.2).
     pub aggregate: AggregateConfig,
-    /// A folder for APCs cached on disk between runs [path]; `None` builds them in memory.
+    /// A folder for APCs cached on disk between runs \[path\]; `None` builds them in memory.
     pub apc_cache_dir: Option<PathBuf>,
-    /// APCs kept in memory [clouds] (0 = none).
+    /// APCs kept in memory \[clouds\] (0 = none).
     pub apc_memory_capacity: usize,
-    /// Frames each sequence keeps in memory [frames].
+    /// Frames each sequence keeps in memory \[frames\].
     pub frame_cache_capacity: usize,
     /// Training augmentation.
     pub augmentation: AugmentationConfig,
@@ -209,20 +209,20 @@ impl Default for DataConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OptimiserConfig {
-    /// Initial learning rate of each stage [1].
+    /// Initial learning rate of each stage \[1\].
     pub learning_rate: f64,
-    /// Momentum `μ` of `b ← μ·b + (1 − dampening)·g` [1] (FCGF's `config.momentum`; its
+    /// Momentum `μ` of `b ← μ·b + (1 − dampening)·g` \[1\] (FCGF's `config.momentum`; its
     /// `sgd_momentum` key is unused).
     pub momentum: f64,
-    /// L2 weight decay added to the gradient, `g ← g + wd·θ` [1].
+    /// L2 weight decay added to the gradient, `g ← g + wd·θ` \[1\].
     pub weight_decay: f64,
-    /// Dampening of the momentum update [1] (PyTorch default 0; FCGF's `sgd_dampening` key is
+    /// Dampening of the momentum update \[1\] (PyTorch default 0; FCGF's `sgd_dampening` key is
     /// unused).
     pub dampening: f64,
     /// Nesterov momentum.
     pub nesterov: bool,
     /// Learning-rate factor per epoch, `lr_e = lr·γ^e` (`ExponentialLR`, stepped once per
-    /// epoch) [1].
+    /// epoch) \[1\].
     pub lr_decay: f64,
 }
 
@@ -255,13 +255,13 @@ pub enum StageInit {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StageConfig {
-    /// Name [text], used in checkpoint names (`<name>-best.safetensors`).
+    /// Name \[text\], used in checkpoint names (`<name>-best.safetensors`).
     pub name: String,
-    /// d1 of the pairs [m].
+    /// d1 of the pairs \[m\].
     pub min_distance: f64,
-    /// d2 of the pairs [m].
+    /// d2 of the pairs \[m\].
     pub max_distance: f64,
-    /// Epochs [1].
+    /// Epochs \[1\].
     pub num_epochs: usize,
 }
 
@@ -269,7 +269,7 @@ pub struct StageConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ScheduleConfig {
-    /// Pairs per optimiser step [pairs] (FCGF_APR scripts: 4; FCGF: 8).
+    /// Pairs per optimiser step \[pairs\] (FCGF_APR scripts: 4; FCGF: 8).
     pub batch_size: usize,
     /// The stages, run in order. Each stage after the first starts from the previous
     /// stage's weights only: fresh optimiser state, learning rate back to its initial
@@ -277,13 +277,13 @@ pub struct ScheduleConfig {
     pub stages: Vec<StageConfig>,
     /// Which weights of the previous stage a later stage starts from.
     pub stage_init: StageInit,
-    /// Weights to start the first stage from (a checkpoint of `apr train`) [path]; `None`
+    /// Weights to start the first stage from (a checkpoint of `apr train`) \[path\]; `None`
     /// initialises from the seed.
     pub init_weights: Option<PathBuf>,
     /// Steps with a non-finite loss or gradient are skipped; after this many the run stops
-    /// with an error [steps].
+    /// with an error \[steps\].
     pub max_nonfinite_steps: usize,
-    /// Also write the resumable checkpoint every this many steps [steps]; 0 = at the end of
+    /// Also write the resumable checkpoint every this many steps \[steps\]; 0 = at the end of
     /// every epoch only (the reference).
     pub checkpoint_every_steps: usize,
 }
@@ -322,15 +322,15 @@ impl Default for ScheduleConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvaluationConfig {
-    /// Points sampled from each cloud of a validation pair [points] (`find_corr`: 5000).
+    /// Points sampled from each cloud of a validation pair \[points\] (`find_corr`: 5000).
     pub num_points: usize,
     /// A correspondence is a hit when its points lie closer than this after the ground
-    /// truth [m] (`hit_ratio_thresh`: 0.3 in APR's scripts, 0.1 in FCGF's config).
+    /// truth \[m\] (`hit_ratio_thresh`: 0.3 in APR's scripts, 0.1 in FCGF's config).
     pub hit_threshold: f64,
     /// A pair is a feature match when more than this fraction of its correspondences are
-    /// hits [1] (FCGF's hard-coded 0.05).
+    /// hits \[1\] (FCGF's hard-coded 0.05).
     pub feature_match_threshold: f64,
-    /// Validation pairs used per validation [pairs] (`val_max_iter`: 400).
+    /// Validation pairs used per validation \[pairs\] (`val_max_iter`: 400).
     pub max_pairs: usize,
     /// Validate once before the first epoch of each stage (FCGF does).
     pub validate_before_training: bool,
@@ -614,7 +614,7 @@ impl ExperimentConfig {
         }
     }
 
-    /// The radius of positive pairs [m] (`positive_radius_voxels` × voxel, 0.45 m for KITTI).
+    /// The radius of positive pairs \[m\] (`positive_radius_voxels` × voxel, 0.45 m for KITTI).
     pub fn positive_radius(&self) -> f32 {
         (self.loss.contrastive.positive_radius_voxels * self.data.voxel_size as f64) as f32
     }

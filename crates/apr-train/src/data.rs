@@ -161,13 +161,13 @@ pub fn pairs_from_list(sources: &[NamedSource], list: &PairList) -> Result<Vec<P
 /// One voxelized key frame of a sample.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameSample {
-    /// Integer voxel coordinates `floor(p / v)` [voxels].
+    /// Integer voxel coordinates `floor(p / v)` \[voxels\].
     pub coords: Vec<[i32; 3]>,
-    /// The representative (first raw) point of each voxel [m], after augmentation.
+    /// The representative (first raw) point of each voxel \[m\], after augmentation.
     pub points: Vec<[f32; 3]>,
-    /// The input feature of each voxel (ones, jittered) [1].
+    /// The input feature of each voxel (ones, jittered) \[1\].
     pub features: Vec<f32>,
-    /// The key frame's voxelized APC [m] in the same (augmented) coordinates, for APR.
+    /// The key frame's voxelized APC \[m\] in the same (augmented) coordinates, for APR.
     pub apc: Option<Vec<[f32; 3]>>,
 }
 
@@ -182,7 +182,7 @@ pub struct Sample {
     pub target: FrameSample,
     /// The ground truth in the augmented coordinates.
     pub target_from_source: Pose,
-    /// The radius of the positives [m] (scaled with the pair).
+    /// The radius of the positives \[m\] (scaled with the pair).
     pub positive_radius: f32,
     /// Positive voxel pairs `(source row, target row)`.
     pub positives: Vec<[u32; 2]>,
@@ -202,11 +202,11 @@ pub enum AugmentMode {
 /// The inputs of [`prepare_sample`] that do not change between pairs.
 #[derive(Debug, Clone)]
 pub struct SampleOptions {
-    /// Voxel edge [m].
+    /// Voxel edge \[m\].
     pub voxel_size: f32,
-    /// Points at least this far from the sensor are dropped [m].
+    /// Points at least this far from the sensor are dropped \[m\].
     pub max_range: Option<f32>,
-    /// Radius of the positives before scaling [m].
+    /// Radius of the positives before scaling \[m\].
     pub positive_radius: f32,
     /// The augmentation.
     pub augmentation: AugmentationConfig,

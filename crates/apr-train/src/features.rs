@@ -15,11 +15,11 @@ use crate::model::Model;
 /// The descriptors of one scan, row-aligned.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScanFeatures {
-    /// Integer voxel coordinates [voxels].
+    /// Integer voxel coordinates \[voxels\].
     pub coords: Vec<[i32; 3]>,
-    /// The representative (first raw) point of each voxel [m].
+    /// The representative (first raw) point of each voxel \[m\].
     pub points: Vec<[f32; 3]>,
-    /// Descriptors, `dim` values per voxel, row-major [1].
+    /// Descriptors, `dim` values per voxel, row-major \[1\].
     pub features: Vec<f32>,
     /// Descriptor dimension.
     pub dim: usize,

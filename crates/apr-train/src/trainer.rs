@@ -63,16 +63,16 @@ pub enum SkipReason {
     EmptyBatch,
 }
 
-/// Wall time of the parts of a step [s].
+/// Wall time of the parts of a step \[s\].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct StepTiming {
-    /// Loading frames and APCs, augmentation, voxelization, positive pairs [s].
+    /// Loading frames and APCs, augmentation, voxelization, positive pairs \[s\].
     pub data: f64,
-    /// Encoder on both sides, decoder, losses (k-d trees of the Chamfer targets included) [s].
+    /// Encoder on both sides, decoder, losses (k-d trees of the Chamfer targets included) \[s\].
     pub forward: f64,
-    /// Back-propagation and the gradient norm [s].
+    /// Back-propagation and the gradient norm \[s\].
     pub backward: f64,
-    /// The SGD update [s].
+    /// The SGD update \[s\].
     pub optimiser: f64,
 }
 
@@ -81,15 +81,15 @@ pub struct StepTiming {
 pub struct StepOutcome {
     /// The loss terms (also when the step was skipped for a non-finite value).
     pub loss: Option<LossValues>,
-    /// The positive term of the hardest-contrastive loss [1].
+    /// The positive term of the hardest-contrastive loss \[1\].
     pub positive_loss: f64,
-    /// The negative term [1].
+    /// The negative term \[1\].
     pub negative_loss: f64,
     /// Positive pairs used by the loss.
     pub num_positive: usize,
     /// Hardest negatives kept per side.
     pub num_negative: [usize; 2],
-    /// L2 norm of all gradients [1].
+    /// L2 norm of all gradients \[1\].
     pub grad_norm: f64,
     /// Why the weights were not updated, if they were not.
     pub skipped: Option<SkipReason>,
@@ -182,7 +182,7 @@ pub struct StepRecord {
     pub num_steps: usize,
     /// Steps completed over the run, this one included.
     pub global_step: u64,
-    /// Learning rate of the epoch [1].
+    /// Learning rate of the epoch \[1\].
     pub learning_rate: f64,
     /// Pairs used.
     pub num_samples: usize,
@@ -207,7 +207,7 @@ pub struct ValidationRecord {
     /// The result.
     #[serde(flatten)]
     pub summary: ValidationSummary,
-    /// Wall time [s].
+    /// Wall time \[s\].
     pub elapsed: f64,
 }
 
@@ -224,19 +224,19 @@ pub struct EpochRecord {
     pub num_epochs: usize,
     /// Steps completed over the run.
     pub global_step: u64,
-    /// Learning rate of the epoch [1].
+    /// Learning rate of the epoch \[1\].
     pub learning_rate: f64,
     /// Steps that updated the weights.
     pub num_steps: usize,
     /// Steps skipped.
     pub num_skipped: usize,
-    /// Mean total loss over the updating steps [1].
+    /// Mean total loss over the updating steps \[1\].
     pub mean_loss: f64,
-    /// Mean metric loss [1].
+    /// Mean metric loss \[1\].
     pub mean_metric_loss: f64,
-    /// Mean Σ Chamfer [m²].
+    /// Mean Σ Chamfer \[m²\].
     pub mean_chamfer: f64,
-    /// Mean Σ offset L2 [m²].
+    /// Mean Σ offset L2 \[m²\].
     pub mean_offset_l2: f64,
     /// Validation after the epoch.
     pub validation: Option<ValidationSummary>,

@@ -27,9 +27,9 @@ const NN_BLOCK_ROWS: usize = 500;
 pub struct ValidationSummary {
     /// Pairs evaluated.
     pub num_pairs: usize,
-    /// Fraction of pairs whose hit ratio exceeds the threshold [1].
+    /// Fraction of pairs whose hit ratio exceeds the threshold \[1\].
     pub feature_match_recall: f64,
-    /// Mean hit ratio over the pairs [1].
+    /// Mean hit ratio over the pairs \[1\].
     pub mean_hit_ratio: f64,
 }
 
@@ -79,7 +79,7 @@ pub fn nearest_features(queries: &Tensor, candidates: &Tensor) -> Result<Vec<u32
 }
 
 /// The hit ratio of one pair (module docs, steps 1–3). `points*` are the voxels'
-/// representative points [m], `features*` the descriptors `[N, C]`, row-aligned.
+/// representative points \[m\], `features*` the descriptors `[N, C]`, row-aligned.
 pub fn hit_ratio(
     source_points: &[[f32; 3]],
     source_features: &Tensor,

@@ -21,7 +21,7 @@ pub(crate) enum Scalar {
 }
 
 impl Scalar {
-    /// Size of one value [bytes].
+    /// Size of one value \[bytes\].
     pub(crate) fn size(self) -> usize {
         match self {
             Scalar::I8 | Scalar::U8 => 1,

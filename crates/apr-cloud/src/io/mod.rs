@@ -8,7 +8,7 @@
 //! | PCD | `.pcd` | ASCII, binary, binary_compressed (LZF) | binary (others via [`write_pcd`]) | intensity, normals, ring, labels |
 //! | NumPy | `.npy` | `<f4`/`<f8`, `N×k`, `k ≥ 3` | `<f4`, `N×3/4/5` | intensity (col 3), ring (col 4) |
 //!
-//! [`read`] and [`write`] choose the format from the extension ([`Format::from_path`];
+//! [`read()`] and [`write()`] choose the format from the extension ([`Format::from_path`];
 //! `.pcd.bin` is recognised before `.bin`). [`decode`] and [`encode`] do the same on bytes in
 //! memory, which is what the property tests and `cargo xtask fuzz-readers` drive. The generic
 //! `.npy` functions ([`read_npy_f64`], [`write_npy_f64`], …) read and write arrays of any shape,
@@ -132,7 +132,7 @@ impl Format {
         }
     }
 
-    /// The attributes [`write`] stores in this format (others are dropped on writing).
+    /// The attributes [`write()`] stores in this format (others are dropped on writing).
     pub fn stored_attributes(self) -> &'static [&'static str] {
         match self {
             Format::KittiBin => &["intensity"],

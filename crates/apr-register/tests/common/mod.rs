@@ -44,7 +44,7 @@ pub fn moved(points: &[[f32; 3]], pose: &Pose) -> Vec<[f32; 3]> {
     out
 }
 
-/// Gaussian-ish noise (sum of uniforms) of standard deviation `sigma` [m] on every coordinate.
+/// Gaussian-ish noise (sum of uniforms) of standard deviation `sigma` \[m\] on every coordinate.
 pub fn add_noise(rng: &mut ChaCha8Rng, points: &mut [[f32; 3]], sigma: f32) {
     for p in points {
         for c in p.iter_mut() {

@@ -66,7 +66,7 @@ pub use report::{
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FpfhMethodConfig {
-    /// Voxel edge [m]. Default 0.3 (the learned encoders' `data.voxel_size`).
+    /// Voxel edge \[m\]. Default 0.3 (the learned encoders' `data.voxel_size`).
     pub voxel_size: f32,
     /// Normal estimation. Default 0.6 m / 30 (2 × voxel, Open3D's FPFH recipe).
     pub normals: NormalConfig,
@@ -105,7 +105,7 @@ pub struct EvalMethod {
 /// The descriptors of one scan, row-aligned with its voxel points.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Described {
-    /// Representative point of each voxel [m].
+    /// Representative point of each voxel \[m\].
     pub points: Vec<[f32; 3]>,
     /// Descriptors, `dim` per voxel, row-major.
     pub features: Vec<f32>,
@@ -115,7 +115,7 @@ pub struct Described {
     pub normals: Option<Vec<[f32; 3]>>,
     /// Points of the raw scan.
     pub num_input_points: usize,
-    /// Wall time of voxelization and description [s].
+    /// Wall time of voxelization and description \[s\].
     pub seconds: f64,
 }
 
@@ -194,7 +194,7 @@ pub struct EvalConfig {
     /// 4 points within 0.3 m) FPFH's few percent of correct matches almost never give a
     /// hypothesis that passes the checkers within a budget that fits a CPU.
     pub fpfh_ransac: Option<RansacConfig>,
-    /// Voxels drawn from each cloud before matching [points]; `None` keeps all (`test_apr.py`),
+    /// Voxels drawn from each cloud before matching \[points\]; `None` keeps all (`test_apr.py`),
     /// `Some(5000)` is `test_fcgf.py`'s sampling mode.
     pub sample_points: Option<usize>,
     /// Seed of the point sampling (mixed with each pair's identity).
@@ -204,7 +204,7 @@ pub struct EvalConfig {
     pub icp: Option<IcpConfig>,
     /// Normals for point-to-plane ICP when the method has none.
     pub icp_normals: NormalConfig,
-    /// Distance bins of Table 3 [m]: a pair belongs to the first bin with `d1 ≤ d ≤ d2`.
+    /// Distance bins of Table 3 \[m\]: a pair belongs to the first bin with `d1 ≤ d ≤ d2`.
     /// Default the paper's [5, 10], [10, 20], [20, 30], [30, 40], [40, 50].
     pub bins: Vec<[f64; 2]>,
     /// The criterion of Table 3 (the paper: normal).
@@ -289,13 +289,13 @@ pub struct PairRegistration {
     /// `max_correspondence_distance` (the inlier ratio RANSAC had to find), when a truth was
     /// given.
     pub truth_inlier_ratio: Option<f64>,
-    /// Wall time of matching, RANSAC and ICP [s].
+    /// Wall time of matching, RANSAC and ICP \[s\].
     pub seconds: f64,
-    /// Of that, the feature-space nearest neighbours (correspondences) [s].
+    /// Of that, the feature-space nearest neighbours (correspondences) \[s\].
     pub matching_seconds: f64,
-    /// Of that, RANSAC [s].
+    /// Of that, RANSAC \[s\].
     pub ransac_seconds: f64,
-    /// Of that, ICP [s] (`None` without ICP).
+    /// Of that, ICP \[s\] (`None` without ICP).
     pub icp_seconds: Option<f64>,
 }
 
@@ -349,16 +349,16 @@ pub struct PairRecord {
     pub t0: u64,
     /// Target frame id.
     pub t1: u64,
-    /// Distance between the two LiDAR centres, `‖t_gt‖` [m] (`None` when the ground truth
+    /// Distance between the two LiDAR centres, `‖t_gt‖` \[m\] (`None` when the ground truth
     /// failed to load).
     pub distance_m: Option<f64>,
     /// Outcome.
     pub status: PairStatus,
     /// The error message of a failure.
     pub message: Option<String>,
-    /// RRE [deg] (`None` without an estimate, which counts as infinite).
+    /// RRE \[deg\] (`None` without an estimate, which counts as infinite).
     pub rre_deg: Option<f64>,
-    /// RTE [m].
+    /// RTE \[m\].
     pub rte_m: Option<f64>,
     /// Verdict under the loose criterion (5°, 2 m).
     pub loose: bool,
@@ -382,16 +382,16 @@ pub struct PairRecord {
     /// Frames whose descriptors this record computed (0–2; descriptors of a frame shared with
     /// an earlier pair are reused).
     pub frames_described: usize,
-    /// Wall time of those descriptors [s].
+    /// Wall time of those descriptors \[s\].
     pub features_s: f64,
-    /// Wall time of matching, RANSAC and ICP [s].
+    /// Wall time of matching, RANSAC and ICP \[s\].
     pub registration_s: f64,
-    /// Of that, nearest neighbours in feature space (correspondences) [s]; `None` when
+    /// Of that, nearest neighbours in feature space (correspondences) \[s\]; `None` when
     /// matching was not reached or failed.
     pub matching_s: Option<f64>,
-    /// Of that, RANSAC [s]; `None` when RANSAC was not reached or failed.
+    /// Of that, RANSAC \[s\]; `None` when RANSAC was not reached or failed.
     pub ransac_s: Option<f64>,
-    /// Of that, ICP [s]; `None` without ICP.
+    /// Of that, ICP \[s\]; `None` without ICP.
     pub icp_s: Option<f64>,
     /// The estimate `target_from_source`, row-major 3 × 4.
     pub estimate: Option<[[f64; 4]; 3]>,
@@ -466,7 +466,7 @@ fn pair_key(seed: u64, pair: &Pair, role: u64) -> u64 {
     derive(seed, Purpose::Evaluation, &[h, pair.t0, pair.t1, role])
 }
 
-/// The fraction of `corr` that `truth` maps within `threshold` [m].
+/// The fraction of `corr` that `truth` maps within `threshold` \[m\].
 fn truth_inlier_ratio(
     source: &[[f32; 3]],
     target: &[[f32; 3]],
@@ -493,7 +493,7 @@ fn truth_inlier_ratio(
 pub struct RegistrationFailure {
     /// The error (e.g. no RANSAC hypothesis passed the checkers).
     pub error: Error,
-    /// Wall time until the failure [s].
+    /// Wall time until the failure \[s\].
     pub seconds: f64,
     /// Putative correspondences, when matching finished.
     pub num_correspondences: Option<usize>,

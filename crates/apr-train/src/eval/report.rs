@@ -79,9 +79,9 @@ pub struct CriterionSummary {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BinSummary {
-    /// Lower edge [m].
+    /// Lower edge \[m\].
     pub min_m: f64,
-    /// Upper edge [m].
+    /// Upper edge \[m\].
     pub max_m: f64,
     /// Pairs in the bin.
     pub num_pairs: usize,
@@ -115,20 +115,20 @@ pub struct MethodSummary {
     pub num_unbinned: usize,
     /// Of those, accepted by the bin criterion.
     pub num_unbinned_successful: usize,
-    /// Mean wall time of one frame's descriptors, over the frames computed [s].
+    /// Mean wall time of one frame's descriptors, over the frames computed \[s\].
     pub mean_features_s: Option<f64>,
-    /// Mean wall time of matching + RANSAC (+ ICP), over the pairs that reached it [s].
+    /// Mean wall time of matching + RANSAC (+ ICP), over the pairs that reached it \[s\].
     pub mean_registration_s: Option<f64>,
     /// Mean fraction of correct putative correspondences (within RANSAC's threshold under the
     /// ground truth), over the pairs that reached matching.
     pub mean_truth_inlier_ratio: Option<f64>,
-    /// Median wall time of one frame's descriptors, over the frames computed [s].
+    /// Median wall time of one frame's descriptors, over the frames computed \[s\].
     pub median_features_s: Option<f64>,
-    /// Median wall time of feature matching per pair, over the pairs that registered [s].
+    /// Median wall time of feature matching per pair, over the pairs that registered \[s\].
     pub median_matching_s: Option<f64>,
-    /// Median wall time of RANSAC per pair, over the pairs that registered [s].
+    /// Median wall time of RANSAC per pair, over the pairs that registered \[s\].
     pub median_ransac_s: Option<f64>,
-    /// Median wall time of ICP per pair, over the pairs that ran it [s].
+    /// Median wall time of ICP per pair, over the pairs that ran it \[s\].
     pub median_icp_s: Option<f64>,
 }
 
@@ -270,7 +270,7 @@ impl EvalReport {
         self.methods.iter().find(|m| m.method == method)
     }
 
-    /// Table 1 in Markdown: per method, mean RRE [°], mean RTE [cm] over the accepted pairs
+    /// Table 1 in Markdown: per method, mean RRE [°], mean RTE \[cm\] over the accepted pairs
     /// and RR [%] under each criterion, then the number of pairs and of failures.
     pub fn table1_markdown(&self) -> String {
         let mut s = String::from("| Method |");

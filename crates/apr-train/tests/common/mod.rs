@@ -13,7 +13,7 @@ pub fn sequence(seed: u64, num_frames: usize) -> InMemorySequence {
     sequence_with(seed, num_frames, 16, 400, 25.0)
 }
 
-/// [`sequence`] with another sensor resolution and range [m].
+/// [`sequence`] with another sensor resolution and range \[m\].
 pub fn sequence_with(
     seed: u64,
     num_frames: usize,
