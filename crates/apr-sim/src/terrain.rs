@@ -237,6 +237,19 @@ impl Terrain {
             }
             return self.cast_from(o, d, nb as f32 * per_band, t_max);
         }
+        self.walk_bands(bands, per_band, o, d, t_max)
+    }
+
+    /// The band loop of [`Terrain::cast_seen`]: the ground walk starts at the first band
+    /// (`per_band` of ray parameter each) whose lowest ray point is not above the band's top.
+    fn walk_bands(
+        &self,
+        bands: &[f32],
+        per_band: f32,
+        o: [f32; 3],
+        d: [f32; 3],
+        t_max: f32,
+    ) -> Option<(f32, [f32; 3])> {
         for (b, &top) in bands.iter().enumerate() {
             let ta = b as f32 * per_band;
             if ta >= t_max {
@@ -696,19 +709,7 @@ mod tests {
         }
         let nb = horizon.num_bands;
         let bands = &horizon.max[sector * nb..(sector + 1) * nb];
-        let per_band = BAND / horiz;
-        for (b, &top) in bands.iter().enumerate() {
-            let ta = b as f32 * per_band;
-            if ta >= t_max {
-                return None;
-            }
-            let tb = (ta + per_band).min(t_max);
-            let z_low = o[2] + d[2] * if d[2] < 0.0 { tb } else { ta };
-            if z_low <= top {
-                return t.cast_from(o, d, ta, t_max);
-            }
-        }
-        t.cast_from(o, d, nb as f32 * per_band, t_max)
+        t.walk_bands(bands, BAND / horiz, o, d, t_max)
     }
 
     #[test]
