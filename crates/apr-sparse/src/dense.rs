@@ -220,24 +220,6 @@ fn backward<T: Real>(
     out
 }
 
-impl LinearOp {
-    fn fwd<T: Real>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<Vec<T>> {
-        let (n, c_in, c_out) = dims(l1, l2, l3)?;
-        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse linear: x")?;
-        let w = storage::contiguous::<T>(s2, l2, &"apr-sparse linear: weight")?;
-        let b = storage::contiguous::<T>(s3, l3, &"apr-sparse linear: bias")?;
-        Ok(forward(x, w, b, n, c_in, c_out, self.activation))
-    }
-}
-
 impl CustomOp3 for LinearOp {
     fn name(&self) -> &'static str {
         "apr-sparse-linear"
@@ -252,12 +234,14 @@ impl CustomOp3 for LinearOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (n, _, c_out) = dims(l1, l2, l3)?;
-        Ok((
-            storage::by_float_type!(s1, "apr-sparse linear", |T| self
-                .fwd::<T>(s1, l1, s2, l2, s3, l3)),
-            Shape::from((n, c_out)),
-        ))
+        let (n, c_in, c_out) = dims(l1, l2, l3)?;
+        let y = storage::by_float_type!(s1, "apr-sparse linear", |T| {
+            let x = storage::contiguous::<T>(s1, l1, &"apr-sparse linear: x")?;
+            let w = storage::contiguous::<T>(s2, l2, &"apr-sparse linear: weight")?;
+            let b = storage::contiguous::<T>(s3, l3, &"apr-sparse linear: bias")?;
+            candle_core::Result::Ok(forward(x, w, b, n, c_in, c_out, self.activation))
+        });
+        Ok((y, Shape::from((n, c_out))))
     }
 
     fn bwd(
@@ -273,9 +257,6 @@ impl CustomOp3 for LinearOp {
         let op = LinearBackwardOp {
             activation: self.activation,
             y: y.contiguous()?,
-            n,
-            c_in,
-            c_out,
         };
         let all = x.apply_op3_no_bwd(w, &grad.contiguous()?, &op)?;
         let dx = all.narrow(0, 0, n * c_in)?.reshape((n, c_in))?;
@@ -299,38 +280,6 @@ impl CustomOp3 for LinearOp {
 struct LinearBackwardOp {
     activation: Activation,
     y: Tensor,
-    n: usize,
-    c_in: usize,
-    c_out: usize,
-}
-
-impl LinearBackwardOp {
-    fn run<T: Real>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<Vec<T>> {
-        let (n, c_in, c_out) = (self.n, self.c_in, self.c_out);
-        let x = storage::contiguous::<T>(s1, l1, &"apr-sparse linear: x")?;
-        let w = storage::contiguous::<T>(s2, l2, &"apr-sparse linear: weight")?;
-        let g = storage::contiguous::<T>(s3, l3, &"apr-sparse linear: output gradient")?;
-        storage::with_slice::<T, _>(&self.y, &"apr-sparse linear: output", |y| {
-            if x.len() != n * c_in
-                || w.len() != c_out * c_in
-                || g.len() != n * c_out
-                || y.len() != g.len()
-            {
-                candle_core::bail!(
-                    "apr-sparse linear backward: inputs do not fit the forward shapes"
-                );
-            }
-            Ok(backward(x, w, y, g, n, c_in, c_out, self.activation))
-        })
-    }
 }
 
 impl CustomOp3 for LinearBackwardOp {
@@ -347,12 +296,23 @@ impl CustomOp3 for LinearBackwardOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let len = self.n * self.c_in + self.c_out * self.c_in + self.c_out;
-        Ok((
-            storage::by_float_type!(s1, "apr-sparse linear backward", |T| self
-                .run::<T>(s1, l1, s2, l2, s3, l3)),
-            Shape::from(len),
-        ))
+        let (n, c_in) = l1.shape().dims2()?;
+        let (c_out, w_in) = l2.shape().dims2()?;
+        if w_in != c_in || l3.shape().dims2()? != (n, c_out) {
+            candle_core::bail!("apr-sparse linear backward: inputs do not fit the forward shapes");
+        }
+        let all = storage::by_float_type!(s1, "apr-sparse linear backward", |T| {
+            let x = storage::contiguous::<T>(s1, l1, &"apr-sparse linear: x")?;
+            let w = storage::contiguous::<T>(s2, l2, &"apr-sparse linear: weight")?;
+            let g = storage::contiguous::<T>(s3, l3, &"apr-sparse linear: output gradient")?;
+            storage::with_slice::<T, _>(&self.y, &"apr-sparse linear: output", |y| {
+                if y.len() != g.len() {
+                    candle_core::bail!("apr-sparse linear backward: output and gradient differ");
+                }
+                Ok(backward(x, w, y, g, n, c_in, c_out, self.activation))
+            })
+        });
+        Ok((all, Shape::from(n * c_in + c_out * c_in + c_out)))
     }
 }
 
