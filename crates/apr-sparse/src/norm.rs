@@ -95,24 +95,6 @@ fn stats<T: Real>(x: &[T], n: usize, c: usize) -> Stats {
     Stats { mean, var }
 }
 
-/// `dy` where `y > 0`, else 0 (the ReLU's backward), over fixed chunks in parallel.
-fn relu_mask<T: Real>(dy: &[T], y: &[T]) -> Vec<T> {
-    let mut out = vec![T::default(); dy.len()];
-    out.par_chunks_mut(CHUNK_ROWS * 64)
-        .zip(
-            dy.par_chunks(CHUNK_ROWS * 64)
-                .zip(y.par_chunks(CHUNK_ROWS * 64)),
-        )
-        .for_each(|(o, (d, y))| {
-            vectorized(|| {
-                for ((o, &d), &y) in o.iter_mut().zip(d).zip(y) {
-                    *o = if y > T::default() { d } else { T::default() };
-                }
-            })
-        });
-    out
-}
-
 /// `y = (x − μ)/√(σ² + ε)·γ + β` with batch statistics, followed by a ReLU when `relu`;
 /// remembers the statistics for the running update and the backward pass.
 #[derive(Debug, Clone)]
@@ -259,7 +241,7 @@ impl BatchNormBackwardOp {
                             "apr-sparse batch norm: output and gradient differ in size"
                         );
                     }
-                    Ok(relu_mask(dy, y))
+                    Ok(crate::pointwise::relu_mask(dy, y))
                 })?;
                 &masked
             }

@@ -104,11 +104,17 @@ fn mask_fwd<T: Real>(
 ) -> candle_core::Result<Vec<T>> {
     let g = data::<T>(s1, l1, "relu backward")?;
     let y = data::<T>(s2, l2, "relu backward")?;
-    Ok(map_chunks(g.len(), |o0, out| {
+    Ok(relu_mask(g, y))
+}
+
+/// `g` where `y > 0`, else 0 (the ReLU's backward from its output `y`), in parallel over fixed
+/// chunks. `g` and `y` have the same length.
+pub(crate) fn relu_mask<T: Real>(g: &[T], y: &[T]) -> Vec<T> {
+    map_chunks(g.len(), |o0, out| {
         for ((o, &gv), &yv) in out.iter_mut().zip(&g[o0..]).zip(&y[o0..]) {
-            *o = if yv.to64() > 0.0 { gv } else { T::default() };
+            *o = if yv > T::default() { gv } else { T::default() };
         }
-    }))
+    })
 }
 
 impl CustomOp2 for ReluMask {

@@ -7,7 +7,7 @@
 //!   spin-waiting workers, beside rayon's pool, which runs this crate's kernels. On a
 //!   two-core machine the two pools take turns spinning on each other's cores: `perf` put 9 % of
 //!   a BN2C forward + backward in candle's barrier wait, and a one-worker pool made the APR
-//!   training step 5–11 % faster in alternating runs (docs/PERFORMANCE.md). [`tune`] therefore
+//!   training step 4–11 % faster in alternating runs (docs/PERFORMANCE.md). [`tune`] therefore
 //!   sets `CANDLE_NUM_THREADS=1` (those ops then run on the calling thread; they are
 //!   memory-bound) unless the variable is already set. It does not change rayon's pool
 //!   (`RAYON_NUM_THREADS`), the one that runs the convolutions and GEMMs.
