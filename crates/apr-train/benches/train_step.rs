@@ -13,7 +13,7 @@ use apr_backbone::{FcgfConfig, Preset};
 use apr_data::{Dataset, SequenceOptions};
 use apr_train::{
     AugmentMode, ExperimentConfig, Model, NamedSource, PairRef, SampleOptions, SampleSource, Sgd,
-    learning_rate, rng, train_step,
+    rng, train_step,
 };
 use candle_core::Device;
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -82,7 +82,7 @@ fn bench(c: &mut Criterion) {
     );
     let model = Model::new(&config, &Device::Cpu).expect("model");
     let mut opt = Sgd::new(&config.optimiser);
-    let lr = learning_rate(&config.optimiser, 0);
+    let lr = config.optimiser.learning_rate;
     let mut g = c.benchmark_group("train_step");
     g.sample_size(10);
     g.measurement_time(Duration::from_secs(30));

@@ -222,8 +222,27 @@ pub struct OptimiserConfig {
     /// Nesterov momentum.
     pub nesterov: bool,
     /// Learning-rate factor per epoch, `lr_e = lr·γ^e` (`ExponentialLR`, stepped once per
-    /// epoch) \[1\].
+    /// epoch) \[1\]; used by [`LrSchedule::Exponential`] only.
     pub lr_decay: f64,
+    /// How the learning rate moves within a stage (default: the reference's `ExponentialLR`).
+    pub lr_schedule: LrSchedule,
+    /// Steps of linear warm-up at the start of each stage, from `learning_rate / warmup_steps`
+    /// up to `learning_rate` \[steps\] (0: none, the reference).
+    pub warmup_steps: usize,
+    /// The learning rate that [`LrSchedule::Cosine`] ends a stage at \[1\].
+    pub min_learning_rate: f64,
+}
+
+/// The learning-rate schedule of a stage (each stage starts it afresh, as it starts a fresh
+/// optimiser).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// `lr·γ^epoch`, stepped once per epoch (FCGF / FCGF_APR's `ExponentialLR`).
+    Exponential,
+    /// Half a cosine from `learning_rate` after the warm-up down to `min_learning_rate` at the
+    /// stage's last step, stepped every step.
+    Cosine,
 }
 
 impl Default for OptimiserConfig {
@@ -237,6 +256,9 @@ impl Default for OptimiserConfig {
             dampening: 0.0,
             nesterov: false,
             lr_decay: 0.99,
+            lr_schedule: LrSchedule::Exponential,
+            warmup_steps: 0,
+            min_learning_rate: 0.0,
         }
     }
 }
@@ -536,6 +558,12 @@ impl ExperimentConfig {
             o.lr_decay,
             o.lr_decay > 0.0 && o.lr_decay <= 1.0,
             "must be in (0, 1]",
+        )?;
+        check(
+            "min_learning_rate",
+            o.min_learning_rate,
+            o.min_learning_rate >= 0.0 && o.min_learning_rate <= o.learning_rate,
+            "must be in [0, optimiser.learning_rate]",
         )
     }
 

@@ -82,8 +82,8 @@ pub mod validate;
 pub use augment::{AugmentationConfig, RotationAxis};
 pub use checkpoint::{Checkpoint, EpochSums, TrainingState};
 pub use config::{
-    DataConfig, EvaluationConfig, ExperimentConfig, Method, ModelConfig, OptimiserConfig,
-    PairSelectionConfig, ScheduleConfig, StageConfig, StageInit,
+    DataConfig, EvaluationConfig, ExperimentConfig, LrSchedule, Method, ModelConfig,
+    OptimiserConfig, PairSelectionConfig, ScheduleConfig, StageConfig, StageInit,
 };
 pub use data::{
     AugmentMode, FrameSample, NamedSource, PairRef, Sample, SampleOptions, SampleSource,
@@ -92,7 +92,7 @@ pub use data::{
 pub use error::{Error, Result};
 pub use features::{Encoder, ScanFeatures};
 pub use model::{BatchLoss, Model};
-pub use optim::{Sgd, learning_rate};
+pub use optim::{Sgd, StepPosition, learning_rate};
 pub use trainer::{
     EpochRecord, NoObserver, Observer, RunOutcome, SkipReason, StageInfo, StepOutcome, StepRecord,
     StepTiming, Trainer, ValidationRecord, train_step,

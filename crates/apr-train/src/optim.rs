@@ -13,8 +13,9 @@
 //!
 //! Parameters without a gradient are left alone (no decay, no buffer update), as PyTorch skips
 //! `p.grad is None`. Each operation is an element-wise candle op in the parameter's dtype, so
-//! the update is deterministic and works on any device. [`learning_rate`] is `ExponentialLR`
-//! stepped once per epoch: `lr_e = lr₀·γ^e`.
+//! the update is deterministic and works on any device. [`learning_rate`] gives the rate of a
+//! step of a stage: `ExponentialLR` stepped once per epoch (`lr_e = lr₀·γ^e`, the reference) or
+//! a per-step half cosine, either after an optional linear warm-up.
 
 use std::collections::BTreeMap;
 
@@ -22,11 +23,61 @@ use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 
 use crate::Result;
-use crate::config::OptimiserConfig;
+use crate::config::{LrSchedule, OptimiserConfig};
 
-/// The learning rate of epoch `epoch` (0-based) of a stage: `lr₀·γ^epoch`.
-pub fn learning_rate(config: &OptimiserConfig, epoch: usize) -> f64 {
-    config.learning_rate * config.lr_decay.powi(epoch as i32)
+/// Where a step stands in its stage, for [`learning_rate`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StepPosition {
+    /// Epoch of the stage (0-based).
+    pub epoch: usize,
+    /// Step within the epoch (0-based).
+    pub step: usize,
+    /// Steps per epoch of the stage.
+    pub steps_per_epoch: usize,
+    /// Epochs of the stage.
+    pub num_epochs: usize,
+}
+
+impl StepPosition {
+    /// The step's index within its stage (0-based).
+    pub fn index(&self) -> usize {
+        self.epoch * self.steps_per_epoch + self.step
+    }
+
+    /// Steps of the whole stage.
+    pub fn total(&self) -> usize {
+        self.num_epochs * self.steps_per_epoch
+    }
+}
+
+/// The learning rate of the step at `at` of a stage (module docs):
+///
+/// ```text
+/// warm-up (i < W):  lr₀·(i + 1)/W
+/// exponential:      lr₀·γ^epoch
+/// cosine:           lr_min + (lr₀ − lr_min)·(1 + cos(π·(i − W)/(S − W − 1)))/2
+/// ```
+///
+/// with `i` the step's index in the stage, `W` the warm-up steps and `S` the stage's steps.
+pub fn learning_rate(config: &OptimiserConfig, at: StepPosition) -> f64 {
+    let i = at.index();
+    let w = config.warmup_steps;
+    if i < w {
+        return config.learning_rate * (i + 1) as f64 / w as f64;
+    }
+    match config.lr_schedule {
+        LrSchedule::Exponential => config.learning_rate * config.lr_decay.powi(at.epoch as i32),
+        LrSchedule::Cosine => {
+            let span = at.total().saturating_sub(w + 1);
+            let progress = if span == 0 {
+                0.0
+            } else {
+                ((i - w) as f64 / span as f64).min(1.0)
+            };
+            let lo = config.min_learning_rate;
+            lo + (config.learning_rate - lo) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+        }
+    }
 }
 
 /// SGD with momentum buffers keyed by parameter name; see the module docs.
@@ -216,10 +267,57 @@ mod tests {
         assert!((v[0] - (1.0 - 0.1 * 2.0001)).abs() < 1e-7);
     }
 
+    fn at(epoch: usize, step: usize) -> StepPosition {
+        StepPosition {
+            epoch,
+            step,
+            steps_per_epoch: 10,
+            num_epochs: 5,
+        }
+    }
+
     #[test]
     fn exponential_decay_per_epoch() {
         let c = OptimiserConfig::default();
-        assert_eq!(learning_rate(&c, 0), 0.1);
-        assert!((learning_rate(&c, 2) - 0.1 * 0.99 * 0.99).abs() < 1e-15);
+        assert_eq!(learning_rate(&c, at(0, 0)), 0.1);
+        assert_eq!(learning_rate(&c, at(0, 9)), 0.1);
+        assert!((learning_rate(&c, at(2, 3)) - 0.1 * 0.99 * 0.99).abs() < 1e-15);
+    }
+
+    #[test]
+    fn warm_up_then_cosine_reaches_the_floor_at_the_last_step() {
+        let c = OptimiserConfig {
+            learning_rate: 0.5,
+            lr_schedule: LrSchedule::Cosine,
+            warmup_steps: 4,
+            min_learning_rate: 0.01,
+            ..OptimiserConfig::default()
+        };
+        // Linear warm-up: 1/4, 2/4, 3/4, 4/4 of the rate.
+        for (i, f) in [0.25, 0.5, 0.75].into_iter().enumerate() {
+            assert!((learning_rate(&c, at(0, i)) - 0.5 * f).abs() < 1e-12);
+        }
+        // The first step after it is at the peak, the stage's last at the floor.
+        assert!((learning_rate(&c, at(0, 4)) - 0.5).abs() < 1e-12);
+        assert!((learning_rate(&c, at(4, 9)) - 0.01).abs() < 1e-12);
+        // Half way through the cosine: the mean of peak and floor.
+        let mid = 4 + (50 - 4 - 1) / 2;
+        let (e, s) = (mid / 10, mid % 10);
+        let expect = 0.01 + 0.49 * 0.5 * (1.0 + (std::f64::consts::PI * 22.0 / 45.0).cos());
+        assert!((learning_rate(&c, at(e, s)) - expect).abs() < 1e-12);
+        // Monotone after the warm-up.
+        let mut prev = f64::INFINITY;
+        for i in 4..50 {
+            let lr = learning_rate(&c, at(i / 10, i % 10));
+            assert!(lr <= prev, "step {i}: {lr} > {prev}");
+            prev = lr;
+        }
+        // Warm-up applies to the exponential schedule too.
+        let e = OptimiserConfig {
+            warmup_steps: 2,
+            ..OptimiserConfig::default()
+        };
+        assert!((learning_rate(&e, at(0, 0)) - 0.05).abs() < 1e-15);
+        assert!((learning_rate(&e, at(0, 2)) - 0.1).abs() < 1e-15);
     }
 }

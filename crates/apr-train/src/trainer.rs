@@ -46,7 +46,7 @@ use crate::data::{
     pairs_from_list,
 };
 use crate::model::Model;
-use crate::optim::{Sgd, learning_rate};
+use crate::optim::{Sgd, StepPosition, learning_rate};
 use crate::rng::{Purpose, stream};
 use crate::validate::{ValidationSummary, hit_ratio};
 use crate::{Error, Result};
@@ -224,7 +224,7 @@ pub struct EpochRecord {
     pub num_epochs: usize,
     /// Steps completed over the run.
     pub global_step: u64,
-    /// Learning rate of the epoch \[1\].
+    /// Learning rate of the epoch's last step \[1\].
     pub learning_rate: f64,
     /// Steps that updated the weights.
     pub num_steps: usize,
@@ -684,10 +684,16 @@ impl Trainer {
             }
             while self.state.epoch < st.num_epochs {
                 let epoch = self.state.epoch;
-                let lr = learning_rate(&self.config.optimiser, epoch);
                 let order = self.epoch_order(stage, epoch, num_train);
                 let batches: Vec<Vec<usize>> = order.chunks(b).map(<[usize]>::to_vec).collect();
+                let position = |step: usize| StepPosition {
+                    epoch,
+                    step,
+                    steps_per_epoch: per_epoch.div_ceil(b),
+                    num_epochs: st.num_epochs,
+                };
                 for step in self.state.step_in_epoch..batches.len() {
+                    let lr = learning_rate(&self.config.optimiser, position(step));
                     let mut rec = self.step(stage, epoch, step, &batches[step], lr)?;
                     rec.num_steps = batches.len();
                     let accounted = self.account(&rec);
@@ -735,7 +741,10 @@ impl Trainer {
                     epoch: self.state.epoch,
                     num_epochs: st.num_epochs,
                     global_step: self.state.global_step,
-                    learning_rate: lr,
+                    learning_rate: learning_rate(
+                        &self.config.optimiser,
+                        position(batches.len().saturating_sub(1)),
+                    ),
                     num_steps: sums.num_steps,
                     num_skipped: sums.num_skipped,
                     mean_loss: mean(sums.total),

@@ -278,3 +278,68 @@ fn non_finite_steps_are_skipped_counted_and_stop_the_run() {
         .collect();
     assert_eq!(stats_before, stats_after);
 }
+
+/// The learning test: a regression that stops the encoder from learning fails here. A tiny
+/// FCGF encoder trains on four fixed pairs (validated on the same four, no augmentation) with
+/// the shipped recipe's optimiser (lr 0.5, warm-up, cosine); within 48 steps (about 15 s) the
+/// hit ratio at 0.6 m must rise from its initialisation level to at least 1.6× it.
+#[test]
+fn fcgf_learns_to_match_a_fixed_pair_set() {
+    let mut config = common::tiny_config(Method::Fcgf, 6);
+    config.data.augmentation.enabled = false;
+    config.optimiser.learning_rate = 0.5;
+    config.optimiser.lr_schedule = apr_train::LrSchedule::Cosine;
+    config.optimiser.warmup_steps = 8;
+    config.optimiser.min_learning_rate = 0.005;
+    config.evaluation.hit_threshold = 0.6;
+    config.evaluation.num_points = 2000;
+    let mut data = common::data();
+    data.val = data.train.clone();
+    let list = apr_data::PairList {
+        comments: Vec::new(),
+        pairs: [20u64, 70, 120, 170]
+            .into_iter()
+            .map(|t0| apr_data::Pair {
+                sequence: "train".into(),
+                t0,
+                t1: t0 + 4,
+            })
+            .collect(),
+        lines: Vec::new(),
+    };
+    // Each epoch sees every pair four times (8 steps), so that validation runs every 8 steps.
+    let mut repeated = list.clone();
+    repeated.pairs = (0..4).flat_map(|_| list.pairs.clone()).collect();
+    data.train_pairs = Some(repeated);
+    data.val_pairs = Some(list);
+    let mut t = Trainer::new(config, data, None).unwrap();
+    let mut rec = Recorder::default();
+    assert_eq!(t.run(&mut rec).unwrap(), RunOutcome::Finished);
+    assert_eq!(rec.steps.len(), 48);
+    assert!(
+        rec.steps.iter().all(|s| s.num_samples == 2),
+        "a fixed pair was dropped: {:?}",
+        rec.steps.iter().map(|s| s.num_samples).collect::<Vec<_>>()
+    );
+    let initial = rec.validations[0].summary.clone();
+    let last = rec.validations.last().unwrap().summary.clone();
+    let curve: Vec<f64> = rec
+        .validations
+        .iter()
+        .map(|v| v.summary.mean_hit_ratio)
+        .collect();
+    // Measured: 0.023 → 0.046 (a plateau near 0.05 follows on these sparse 16-beam scans);
+    // an optimiser, loss or gradient that stopped working stays at the initial level.
+    assert!(
+        last.mean_hit_ratio > 0.035 && last.mean_hit_ratio > 1.6 * initial.mean_hit_ratio,
+        "hit ratio {} → {}: {curve:?}",
+        initial.mean_hit_ratio,
+        last.mean_hit_ratio
+    );
+    // And it rose steadily, not by one lucky validation.
+    let k = curve.len() / 2;
+    assert!(
+        curve[k..].iter().all(|&h| h > 1.4 * initial.mean_hit_ratio),
+        "{curve:?}"
+    );
+}

@@ -151,8 +151,7 @@ fn read_pose(path: &std::path::Path) -> anyhow::Result<apr_cloud::Pose> {
 
 fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
     use apr_train::{
-        AugmentMode, ExperimentConfig, Model, PairRef, SampleOptions, Sgd, learning_rate,
-        prepare_sample, rng,
+        AugmentMode, ExperimentConfig, Model, PairRef, SampleOptions, Sgd, prepare_sample, rng,
     };
     anyhow::ensure!(a.repeats > 0, "--repeats must be at least 1");
     let config = match &a.config {
@@ -218,7 +217,8 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
     };
     let model = Model::new(&config, &Device::Cpu)?;
     let mut opt = Sgd::new(&config.optimiser);
-    let lr = learning_rate(&config.optimiser, 0);
+    // The peak rate of the first stage (after any warm-up).
+    let lr = config.optimiser.learning_rate;
     let mut parts: [Vec<f64>; 5] = Default::default();
     let mut first = None;
     for i in 0..=a.repeats {

@@ -117,6 +117,11 @@ pub struct Args {
     /// pipeline) run on exactly these pairs.
     #[arg(long, value_name = "DIR")]
     pub export_pairs: Option<PathBuf>,
+    /// Turn every scan by a random heading about its sensor, uniform over ±180° and seeded by
+    /// this value per (sequence, frame), with the ground truth adjusted: the pairs of vehicles
+    /// that meet at any heading (`apr_train::eval::turn`).
+    #[arg(long, value_name = "SEED")]
+    pub turn_seed: Option<u64>,
 }
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
@@ -752,21 +757,32 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out.display()
     );
     let started = std::time::Instant::now();
-    let mut source = DatasetSource::new(&dataset);
+    let mut plain = DatasetSource::new(&dataset);
+    let mut turned;
+    let source: &mut dyn PairSource = match args.turn_seed {
+        Some(seed) => {
+            turned = apr_train::eval::Turned::new(&mut plain, seed);
+            &mut turned
+        }
+        None => &mut plain,
+    };
     let mut progress = Progress::new("eval");
-    let report = apr_train::eval::evaluate(&methods, &list.pairs, &mut source, &cfg, &mut progress);
+    let report = apr_train::eval::evaluate(&methods, &list.pairs, source, &cfg, &mut progress);
     progress.finish();
     let report = report?;
     let command: Vec<String> = std::env::args().collect();
     let preamble = vec![
         format!("Command: `{}`", command.join(" ")),
         format!(
-            "Dataset: {} ({} pairs{})",
+            "Dataset: {} ({} pairs{}{})",
             dataset.root().display(),
             list.pairs.len(),
             args.pairs
                 .as_ref()
-                .map_or(String::new(), |p| format!(" from {}", p.display()))
+                .map_or(String::new(), |p| format!(" from {}", p.display())),
+            args.turn_seed.map_or(String::new(), |s| format!(
+                "; every scan turned by a random heading about its sensor, seed {s}"
+            ))
         ),
         format!(
             "Methods: {}",
@@ -777,13 +793,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .join(", ")
         ),
     ];
-    let written = write_outputs(
-        &report,
-        &out,
-        &mut source,
-        "Registration evaluation",
-        &preamble,
-    )?;
+    let written = write_outputs(&report, &out, source, "Registration evaluation", &preamble)?;
     print_tables(&report);
     println!(
         "\nevaluated in {:.0} s; wrote {}, {}, {}, {} and {} bird's-eye views under {}",

@@ -40,6 +40,8 @@
 //! on the list it is evaluated in, its position there, or the thread count.
 
 pub mod report;
+pub mod stats;
+pub mod turn;
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -61,6 +63,7 @@ pub use report::{
     BinSummary, CriterionSummary, EvalReport, MarkdownTable, MethodSummary, NamedCriterion,
     parse_markdown_tables, parse_records_csv, records_csv, summarize,
 };
+pub use turn::Turned;
 
 /// FPFH descriptors of the voxel points (the built-in baseline).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -209,6 +212,9 @@ pub struct EvalConfig {
     pub bins: Vec<[f64; 2]>,
     /// The criterion of Table 3 (the paper: normal).
     pub bin_criterion: NamedCriterion,
+    /// Distance ranges \[m\] over which the paired comparisons are also reported, beside each
+    /// bin and the whole list (default: [10, 30], where the paper's APR gains most).
+    pub comparison_ranges: Vec<[f64; 2]>,
 }
 
 impl Default for EvalConfig {
@@ -228,6 +234,7 @@ impl Default for EvalConfig {
                 [40.0, 50.0],
             ],
             bin_criterion: NamedCriterion::Normal,
+            comparison_ranges: vec![[10.0, 30.0]],
         }
     }
 }
@@ -261,13 +268,18 @@ impl EvalConfig {
                 "must be at least 1 (or absent to keep every voxel)",
             ));
         }
-        for (i, b) in self.bins.iter().enumerate() {
-            if !(b[0].is_finite() && b[1].is_finite() && 0.0 <= b[0] && b[0] < b[1]) {
-                return Err(Error::config(
-                    format!("bins[{i}]"),
-                    format!("[{}, {}]", b[0], b[1]),
-                    "must be finite with 0 <= d1 < d2 [m]",
-                ));
+        for (key, ranges) in [
+            ("bins", &self.bins),
+            ("comparison_ranges", &self.comparison_ranges),
+        ] {
+            for (i, b) in ranges.iter().enumerate() {
+                if !(b[0].is_finite() && b[1].is_finite() && 0.0 <= b[0] && b[0] < b[1]) {
+                    return Err(Error::config(
+                        format!("{key}[{i}]"),
+                        format!("[{}, {}]", b[0], b[1]),
+                        "must be finite with 0 <= d1 < d2 [m]",
+                    ));
+                }
             }
         }
         Ok(())

@@ -15,6 +15,7 @@ use std::fmt::Write as _;
 use apr_register::{RecallSummary, SuccessCriterion, median, recall};
 use serde::{Deserialize, Serialize};
 
+use super::stats::{PairedComparison, Z95, paired_bootstrap, wilson_interval};
 use super::{EvalConfig, PairRecord, PairStatus};
 use crate::{Error, Result};
 
@@ -301,7 +302,7 @@ impl EvalReport {
     }
 
     /// Table 3 in Markdown: RR [%] under the bin criterion per distance bin, each cell
-    /// `RR (successes/pairs)`.
+    /// `RR [lo, hi] (successes/pairs)` with the 95 % Wilson interval.
     pub fn table3_markdown(&self) -> String {
         let show_other = self.methods.iter().any(|m| m.num_unbinned > 0);
         let mut s = String::from("| Method |");
@@ -316,12 +317,14 @@ impl EvalReport {
             s.push_str("---:|");
         }
         s.push('\n');
-        let cell = |ok: usize, n: usize| {
-            if n == 0 {
-                "– (0/0)".to_string()
-            } else {
-                format!("{:.1} ({ok}/{n})", 100.0 * ok as f64 / n as f64)
-            }
+        let cell = |ok: usize, n: usize| match wilson_interval(ok, n, Z95) {
+            None => "– (0/0)".to_string(),
+            Some([lo, hi]) => format!(
+                "{:.1} [{:.0}, {:.0}] ({ok}/{n})",
+                100.0 * ok as f64 / n as f64,
+                100.0 * lo,
+                100.0 * hi
+            ),
         };
         for m in &self.methods {
             let _ = write!(s, "| {} |", m.method);
@@ -332,6 +335,82 @@ impl EvalReport {
                 let _ = write!(s, " {} |", cell(m.num_unbinned_successful, m.num_unbinned));
             }
             s.push('\n');
+        }
+        s
+    }
+
+    /// The paired comparison of methods `first` and `second` on the pairs both were evaluated
+    /// on whose distance lies in `range` (\[m\], inclusive; `None`: every pair), under the bin
+    /// criterion: see [`paired_bootstrap`] (10 000 resamples, seed 0). `None` when no pair is
+    /// shared.
+    pub fn paired(
+        &self,
+        first: &str,
+        second: &str,
+        range: Option<[f64; 2]>,
+    ) -> Option<PairedComparison> {
+        let criterion = self.config.bin_criterion.criterion();
+        let key = |r: &PairRecord| (r.sequence.clone(), r.t0, r.t1);
+        let seconds: std::collections::HashMap<_, bool> = self
+            .records
+            .iter()
+            .filter(|r| r.method == second)
+            .map(|r| (key(r), r.accepted(&criterion)))
+            .collect();
+        let outcomes: Vec<(bool, bool)> = self
+            .records
+            .iter()
+            .filter(|r| r.method == first)
+            .filter(|r| {
+                range.is_none_or(|[lo, hi]| r.distance_m.is_some_and(|d| lo <= d && d <= hi))
+            })
+            .filter_map(|r| seconds.get(&key(r)).map(|&b| (r.accepted(&criterion), b)))
+            .collect();
+        paired_bootstrap(&outcomes, 10_000, 0)
+    }
+
+    /// Paired comparisons in Markdown: one row per two methods (`A − B`, in evaluation order),
+    /// one column per bin, per [`EvalConfig::comparison_ranges`] and for all pairs; each cell
+    /// the RR difference in points, its 95 % paired-bootstrap interval, the pairs only A / only
+    /// B registered and McNemar's exact p-value.
+    pub fn paired_markdown(&self) -> String {
+        let mut columns: Vec<(String, Option<[f64; 2]>)> = self
+            .config
+            .bins
+            .iter()
+            .chain(&self.config.comparison_ranges)
+            .map(|b| (bin_label(b[0], b[1]), Some(*b)))
+            .collect();
+        columns.push(("all".to_string(), None));
+        let mut s = String::from("| A − B |");
+        for (label, _) in &columns {
+            let _ = write!(s, " {label} |");
+        }
+        s.push_str("\n|---|");
+        for _ in &columns {
+            s.push_str("---:|");
+        }
+        s.push('\n');
+        for (i, a) in self.methods.iter().enumerate() {
+            for b in &self.methods[i + 1..] {
+                let _ = write!(s, "| {} − {} |", a.method, b.method);
+                for (_, range) in &columns {
+                    let cell = match self.paired(&a.method, &b.method, *range) {
+                        None => "–".to_string(),
+                        Some(c) => format!(
+                            "{:+.1} [{:+.0}, {:+.0}] ({}/{}, p {:.2})",
+                            100.0 * c.difference,
+                            100.0 * c.interval[0],
+                            100.0 * c.interval[1],
+                            c.only_first,
+                            c.only_second,
+                            c.p_value
+                        ),
+                    };
+                    let _ = write!(s, " {cell} |");
+                }
+                s.push('\n');
+            }
         }
         s
     }
@@ -443,6 +522,17 @@ impl EvalReport {
             self.config.bin_criterion.label(),
             self.table3_markdown()
         );
+        if self.methods.len() > 1 {
+            let _ = write!(
+                s,
+                "## Paired comparisons, {} criterion\n\nOn the pairs both methods were \
+                 evaluated on: RR(A) − RR(B) in points, its 95 % paired-bootstrap interval over \
+                 pairs, (pairs only A registered / only B registered, McNemar's exact two-sided \
+                 p-value).\n\n{}\n",
+                self.config.bin_criterion.label(),
+                self.paired_markdown()
+            );
+        }
         let _ = write!(s, "## Failures and timing\n\n{}", self.failures_markdown());
         let _ = write!(
             s,

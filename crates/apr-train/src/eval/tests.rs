@@ -303,9 +303,9 @@ fn reports_parse_back_to_the_same_numbers() {
         .find(|t| t.heading.starts_with("Table 3"))
         .unwrap();
     assert_eq!(t3.header, ["Method", "[0, 5]", "[5, 10]", "other"]);
-    assert_eq!(t3.cell("FPFH", "[0, 5]"), Some("100.0 (2/2)"));
-    assert_eq!(t3.cell("FPFH", "[5, 10]"), Some("50.0 (1/2)"));
-    assert_eq!(t3.cell("FPFH", "other"), Some("0.0 (0/1)"));
+    assert_eq!(t3.cell("FPFH", "[0, 5]"), Some("100.0 [34, 100] (2/2)"));
+    assert_eq!(t3.cell("FPFH", "[5, 10]"), Some("50.0 [9, 91] (1/2)"));
+    assert_eq!(t3.cell("FPFH", "other"), Some("0.0 [0, 79] (0/1)"));
     let t1 = tables
         .iter()
         .find(|t| t.heading.starts_with("Table 1"))
