@@ -122,6 +122,14 @@ pub struct Args {
     /// that meet at any heading (`apr_train::eval::turn`).
     #[arg(long, value_name = "SEED")]
     pub turn_seed: Option<u64>,
+    /// Test-time heading search for the learned encoders: describe each source scan under N
+    /// headings (360°/N apart), probe each with a short RANSAC and register the best
+    /// (`apr_train::eval::HeadingSearch`). FPFH is not searched.
+    #[arg(long, value_name = "N")]
+    pub heading_search: Option<usize>,
+    /// RANSAC hypotheses of each heading's probe (with `--heading-search`).
+    #[arg(long, default_value_t = 100_000, value_name = "N")]
+    pub heading_probe_iterations: usize,
 }
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
@@ -749,6 +757,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         cfg.icp = Some(apr_register::IcpConfig::default());
     }
     cfg.bin_criterion = NamedCriterion::Normal;
+    cfg.heading_search = args.heading_search.map(|n| apr_train::eval::HeadingSearch {
+        num_headings: n,
+        probe_iterations: args.heading_probe_iterations,
+    });
     eprintln!(
         "{} pairs from {}, {} methods; writing into {}",
         list.pairs.len(),

@@ -139,6 +139,21 @@ impl EvalMethod {
         }
     }
 
+    /// Describes `cloud` turned by `heading` \[rad\] about its sensor's vertical axis, with the
+    /// voxel points (and normals) turned back into `cloud`'s frame: the descriptors of the scan
+    /// as if the sensor had faced another way ([`HeadingSearch`]).
+    pub fn describe_turned(&self, cloud: &PointCloud, heading: f64) -> Result<Described> {
+        let turn = turn::heading_turn(heading);
+        let mut d = self.describe(&cloud.transformed(&turn))?;
+        let back = turn.inverse();
+        apr_cloud::transform_points(&mut d.points, &back);
+        if let Some(n) = d.normals.as_mut() {
+            let r = Pose::from_parts(nalgebra::Translation3::identity(), back.rotation);
+            apr_cloud::transform_points(n, &r);
+        }
+        Ok(d)
+    }
+
     /// Voxelizes and describes `cloud` (module docs, step 1).
     pub fn describe(&self, cloud: &PointCloud) -> Result<Described> {
         let t = Instant::now();
@@ -215,6 +230,25 @@ pub struct EvalConfig {
     /// Distance ranges \[m\] over which the paired comparisons are also reported, beside each
     /// bin and the whole list (default: [10, 30], where the paper's APR gains most).
     pub comparison_ranges: Vec<[f64; 2]>,
+    /// Test-time heading search for the learned descriptors ([`HeadingSearch`]); `None` (the
+    /// default, the reference protocol) describes each scan once as it is.
+    pub heading_search: Option<HeadingSearch>,
+}
+
+/// Test-time heading search: a learned encoder is only as invariant to the heading as its
+/// training rotations made it, so the source scan is described under `num_headings` turns about
+/// its sensor (`k·360°/n`, `k = 0…n−1`; the voxel points turned back, so every candidate
+/// estimates the same `target_from_source`), each candidate is registered against the target
+/// with a `probe_iterations` RANSAC, and the full RANSAC (and ICP) runs on the candidate with the
+/// most inliers. Costs `n` source descriptions and `n` matchings per pair; FPFH, invariant by
+/// construction, is not searched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeadingSearch {
+    /// Headings tried, evenly spaced over the circle \[count\] (at least 2).
+    pub num_headings: usize,
+    /// RANSAC hypotheses of each heading's probe \[count\] (at least 1).
+    pub probe_iterations: usize,
 }
 
 impl Default for EvalConfig {
@@ -235,6 +269,7 @@ impl Default for EvalConfig {
             ],
             bin_criterion: NamedCriterion::Normal,
             comparison_ranges: vec![[10.0, 30.0]],
+            heading_search: None,
         }
     }
 }
@@ -260,6 +295,22 @@ impl EvalConfig {
         if let Some(icp) = &self.icp {
             icp.validate()
                 .map_err(|e| Error::config("icp", "", e.to_string()))?;
+        }
+        if let Some(h) = &self.heading_search {
+            if h.num_headings < 2 {
+                return Err(Error::config(
+                    "heading_search.num_headings",
+                    h.num_headings,
+                    "must be at least 2 (or no heading search)",
+                ));
+            }
+            if h.probe_iterations == 0 {
+                return Err(Error::config(
+                    "heading_search.probe_iterations",
+                    0,
+                    "must be at least 1",
+                ));
+            }
         }
         if self.sample_points == Some(0) {
             return Err(Error::config(
@@ -610,6 +661,56 @@ pub fn register_described(
     }
 }
 
+/// [`register_described`] over heading candidates of the source ([`HeadingSearch`]): each
+/// candidate is probed with `probe_iterations` hypotheses and without ICP, the one with the most
+/// inliers (the first on ties) is registered with `ransac` and `cfg`. The probes' time is added
+/// to the result's matching, RANSAC and total times. One candidate is plain
+/// [`register_described`].
+pub fn register_searched(
+    sources: &[Arc<Described>],
+    target: &Described,
+    pair: &Pair,
+    ransac: &RansacConfig,
+    cfg: &EvalConfig,
+    truth: Option<&Pose>,
+) -> std::result::Result<PairRegistration, Box<RegistrationFailure>> {
+    let Some(search) = cfg.heading_search.filter(|_| sources.len() > 1) else {
+        return register_described(&sources[0], target, pair, ransac, cfg, truth);
+    };
+    let t = Instant::now();
+    let mut probe = *ransac;
+    probe.max_iterations = search.probe_iterations.min(ransac.max_iterations);
+    let probe_cfg = EvalConfig {
+        icp: None,
+        ..cfg.clone()
+    };
+    let (mut matching, mut ransac_s) = (0.0, 0.0);
+    let mut best: Option<(usize, usize)> = None;
+    for (k, s) in sources.iter().enumerate() {
+        if let Ok(r) = register_described(s, target, pair, &probe, &probe_cfg, None) {
+            matching += r.matching_seconds;
+            ransac_s += r.ransac_seconds;
+            if best.is_none_or(|(n, _)| r.ransac.num_inliers > n) {
+                best = Some((r.ransac.num_inliers, k));
+            }
+        }
+    }
+    let probes = t.elapsed().as_secs_f64();
+    let k = best.map_or(0, |(_, k)| k);
+    match register_described(&sources[k], target, pair, ransac, cfg, truth) {
+        Ok(mut r) => {
+            r.seconds += probes;
+            r.matching_seconds += matching;
+            r.ransac_seconds += ransac_s;
+            Ok(r)
+        }
+        Err(mut f) => {
+            f.seconds += probes;
+            Err(f)
+        }
+    }
+}
+
 /// Describes and registers two loose scans with `method` (`apr register --weights`).
 pub fn register_pair(
     method: &EvalMethod,
@@ -693,6 +794,8 @@ pub fn evaluate(
     let mut frames: HashMap<FrameKey, Cached<PointCloud>> = HashMap::new();
     let mut described: Vec<HashMap<FrameKey, Cached<Described>>> =
         vec![HashMap::new(); methods.len()];
+    let mut turned: Vec<HashMap<(FrameKey, usize), Cached<Described>>> =
+        vec![HashMap::new(); methods.len()];
     let mut records = Vec::with_capacity(pairs.len() * methods.len());
 
     for (i, pair) in pairs.iter().enumerate() {
@@ -759,12 +862,54 @@ pub fn evaluate(
                                 distance,
                                 PairStatus::RegistrationFailed,
                             );
-                            r.features_s = features_s;
-                            r.frames_described = frames_described;
                             r.num_source_voxels = Some(s.points.len());
                             r.num_target_voxels = Some(t.points.len());
-                            match register_described(
-                                &s,
+                            // The source's heading candidates (HeadingSearch), learned only.
+                            let mut sources = vec![s.clone()];
+                            let searched = match (&cfg.heading_search, &method.kind) {
+                                (Some(h), MethodKind::Encoder(_)) => h.num_headings,
+                                _ => 1,
+                            };
+                            for k in 1..searched {
+                                let key = (keys[0].clone(), k);
+                                let d = match turned[m].get(&key) {
+                                    Some(d) => d.clone(),
+                                    None => {
+                                        let cloud = frames
+                                            .entry(keys[0].clone())
+                                            .or_insert_with(|| source.frame(&keys[0].0, keys[0].1))
+                                            .clone();
+                                        let heading =
+                                            std::f64::consts::TAU * k as f64 / searched as f64;
+                                        let d = cloud
+                                            .and_then(|c| {
+                                                method
+                                                    .describe_turned(&c, heading)
+                                                    .map_err(|e| e.to_string())
+                                            })
+                                            .map(Arc::new);
+                                        if let Ok(d) = &d {
+                                            features_s += d.seconds;
+                                        }
+                                        turned[m].insert(key, d.clone());
+                                        d
+                                    }
+                                };
+                                match d {
+                                    Ok(d) => sources.push(d),
+                                    Err(e) => {
+                                        r.message = Some(format!(
+                                            "descriptors of frame {} of {} at heading {k} of \
+                                             {searched}: {e}",
+                                            keys[0].1, keys[0].0
+                                        ));
+                                    }
+                                }
+                            }
+                            r.features_s = features_s;
+                            r.frames_described = frames_described;
+                            match register_searched(
+                                &sources,
                                 &t,
                                 pair,
                                 cfg.ransac_for(method),
@@ -809,6 +954,9 @@ pub fn evaluate(
                 frames.remove(key);
                 for d in &mut described {
                     d.remove(key);
+                }
+                for d in &mut turned {
+                    d.retain(|(k, _), _| k != key);
                 }
             }
         }

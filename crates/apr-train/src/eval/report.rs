@@ -491,9 +491,9 @@ impl EvalReport {
         };
         let _ = write!(
             s,
-            "\nSettings: RANSAC {}; FPFH's RANSAC {}; {}; ICP {}. RR counts every pair of the \
-             list: a pair that fails to load, describe or register is a failure, never \
-             dropped.\n\n",
+            "\nSettings: RANSAC {}; FPFH's RANSAC {}; {}; ICP {}; heading search {}. RR counts \
+             every pair of the list: a pair that fails to load, describe or register is a \
+             failure, never dropped.\n\n",
             describe(&self.config.ransac),
             self.config
                 .fpfh_ransac
@@ -508,6 +508,11 @@ impl EvalReport {
             } else {
                 "off"
             },
+            self.config.heading_search.map_or("off".to_string(), |h| format!(
+                "{} headings for the learned methods, {} probe hypotheses each (their time is in \
+                 the descriptor and registration columns)",
+                h.num_headings, h.probe_iterations
+            )),
         );
         let _ = write!(
             s,

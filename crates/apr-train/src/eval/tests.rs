@@ -489,3 +489,112 @@ fn an_encoder_runs_through_the_driver_deterministically() {
         b.records[0].truth_inlier_ratio
     );
 }
+
+#[test]
+fn turned_descriptions_keep_the_scans_own_points() {
+    let cloud = PointCloud::new(scene(3));
+    let d = EvalMethod::fpfh().describe_turned(&cloud, 0.7).unwrap();
+    assert!(d.points.len() > 1000);
+    // Every voxel point is a raw point of the scan, turned and turned back.
+    let tree = apr_cloud::KdTree::new(cloud.positions()).unwrap();
+    for p in &d.points {
+        let n = tree.nearest(p).unwrap();
+        assert!(
+            n.distance_sq < 1e-8,
+            "{p:?} is {} m from the scan",
+            n.distance_sq.sqrt()
+        );
+    }
+    // The normals came back too: on the ground they stay vertical.
+    let n = d.normals.as_ref().unwrap();
+    let vertical = d
+        .points
+        .iter()
+        .zip(n)
+        .filter(|(p, _)| p[2].abs() < 0.05 && p[0].abs() < 10.0 && p[1].abs() < 4.0)
+        .filter(|(_, n)| n[2].abs() > 0.95)
+        .count();
+    assert!(vertical > 100, "{vertical}");
+}
+
+#[test]
+fn heading_search_registers_the_candidate_that_matches() {
+    // Target: the scene; its descriptors are distinct random codes per point. Candidate 0
+    // carries random codes unrelated to the target (a heading the encoder cannot match),
+    // candidate 1 the target's codes of the corresponding points (the right heading).
+    let points = {
+        let mut v = scene(4);
+        v.truncate(3000);
+        v
+    };
+    let truth = Pose::from_parts(
+        nalgebra::Translation3::new(3.0, -1.0, 0.1),
+        nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.3),
+    );
+    let dim = 8;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let codes: Vec<f32> = (0..points.len() * dim)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let noise: Vec<f32> = (0..points.len() * dim)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let described = |pts: Vec<[f32; 3]>, features: Vec<f32>| Described {
+        points: pts,
+        features,
+        dim,
+        normals: None,
+        num_input_points: points.len(),
+        seconds: 0.0,
+    };
+    let target = described(
+        points
+            .iter()
+            .map(|p| apr_cloud::transform_point(p, &truth))
+            .collect(),
+        codes.clone(),
+    );
+    let wrong = Arc::new(described(points.clone(), noise));
+    let right = Arc::new(described(points.clone(), codes));
+    let mut cfg = quick_config();
+    cfg.ransac.max_iterations = 5_000;
+    let p = pair(0, 1);
+    let ok = |r: &PairRegistration| {
+        let e = apr_register::pose_error(&r.estimate, &truth);
+        e.rre_deg < 0.5 && e.rte_m < 0.1
+    };
+    // Without a search only the first candidate is used: it cannot register.
+    let plain = register_searched(
+        &[wrong.clone(), right.clone()],
+        &target,
+        &p,
+        &cfg.ransac,
+        &cfg,
+        None,
+    );
+    assert!(plain.as_ref().map_or(true, |r| !ok(r)));
+    // With it, the matching candidate wins, whichever position it has.
+    cfg.heading_search = Some(HeadingSearch {
+        num_headings: 2,
+        probe_iterations: 500,
+    });
+    for sources in [
+        vec![wrong.clone(), right.clone()],
+        vec![right.clone(), wrong.clone()],
+    ] {
+        let r = register_searched(&sources, &target, &p, &cfg.ransac, &cfg, Some(&truth)).unwrap();
+        assert!(
+            ok(&r),
+            "{:?}",
+            apr_register::pose_error(&r.estimate, &truth)
+        );
+        assert!(r.truth_inlier_ratio.unwrap() > 0.9);
+    }
+    // Bad settings are named.
+    cfg.heading_search = Some(HeadingSearch {
+        num_headings: 1,
+        probe_iterations: 500,
+    });
+    let e = cfg.validate().unwrap_err().to_string();
+    assert!(e.contains("heading_search.num_headings"), "{e}");
+}
