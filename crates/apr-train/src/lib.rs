@@ -15,7 +15,8 @@
 //!   feature-match recall each epoch, best and last checkpoints.
 //! * [`Sgd`]: PyTorch's SGD (momentum 0.8, weight decay 1e-4 added to the gradient, buffer
 //!   `b = μ·b + g`, dampening 0, no Nesterov) over candle `Var`s; [`learning_rate`] the
-//!   `ExponentialLR(0.99)` per epoch.
+//!   `ExponentialLR(0.99)` per epoch (the reference) or a per-step cosine, either after an
+//!   optional linear warm-up ([`LrSchedule`]; the synthetic presets' CPU recipe).
 //! * [`checkpoint`]: safetensors written atomically (temporary file, `fsync`, rename), with
 //!   the config and the [`TrainingState`] in the metadata.
 //! * [`augment`]: FCGF_APR's augmentation with the unit bugs fixed by default and reproducible
@@ -24,8 +25,10 @@
 //!   initial weights of a config ([`Encoder::random`]).
 //! * [`eval`]: registration evaluation of encoders (and FPFH, the built-in baseline) on pair
 //!   lists: RANSAC with the reference settings, RRE / RTE / RR under the loose, normal and
-//!   strict criteria, the paper's Table 1 and Table 3, per-pair CSV, JSON and Markdown
-//!   (`apr eval`, `apr demo`; usage below).
+//!   strict criteria, the paper's Table 1 and Table 3 with Wilson intervals, paired
+//!   comparisons of methods (bootstrap and exact McNemar, [`eval::stats`]), heading-turned
+//!   pairs ([`eval::turn`]) and a test-time heading search ([`eval::HeadingSearch`]), per-pair
+//!   CSV, JSON and Markdown (`apr eval`, `apr demo`; usage below).
 //!
 //! # Determinism
 //! Every random draw comes from a ChaCha8 stream derived from the seed and the run's counters

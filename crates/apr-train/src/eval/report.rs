@@ -522,8 +522,9 @@ impl EvalReport {
         );
         let _ = write!(
             s,
-            "## Table 3: RR (%) per distance bin, {} criterion\n\nCells: RR (successes/pairs); \
-             a pair belongs to the first bin with d1 <= ‖t_gt‖ <= d2.\n\n{}\n",
+            "## Table 3: RR (%) per distance bin, {} criterion\n\nCells: RR [95 % Wilson \
+             interval] (successes/pairs); a pair belongs to the first bin with d1 <= ‖t_gt‖ <= \
+             d2.\n\n{}\n",
             self.config.bin_criterion.label(),
             self.table3_markdown()
         );
