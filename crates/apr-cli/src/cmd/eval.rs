@@ -130,6 +130,9 @@ pub struct Args {
     /// RANSAC hypotheses of each heading's probe (with `--heading-search`).
     #[arg(long, default_value_t = 100_000, value_name = "N")]
     pub heading_probe_iterations: usize,
+    /// Voxels sampled from each cloud for each heading's probe (with `--heading-search`).
+    #[arg(long, default_value_t = 3_000, value_name = "N")]
+    pub heading_probe_points: usize,
 }
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
@@ -760,6 +763,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.heading_search = args.heading_search.map(|n| apr_train::eval::HeadingSearch {
         num_headings: n,
         probe_iterations: args.heading_probe_iterations,
+        probe_points: args.heading_probe_points,
     });
     eprintln!(
         "{} pairs from {}, {} methods; writing into {}",

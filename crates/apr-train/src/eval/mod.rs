@@ -239,9 +239,10 @@ pub struct EvalConfig {
 /// training rotations made it, so the source scan is described under `num_headings` turns about
 /// its sensor (`k·360°/n`, `k = 0…n−1`; the voxel points turned back, so every candidate
 /// estimates the same `target_from_source`), each candidate is registered against the target
-/// with a `probe_iterations` RANSAC, and the full RANSAC (and ICP) runs on the candidate with the
-/// most inliers. Costs `n` source descriptions and `n` matchings per pair; FPFH, invariant by
-/// construction, is not searched.
+/// with a `probe_iterations` RANSAC on `probe_points` sampled voxels of each side, and the full
+/// matching and RANSAC (and ICP) run on the candidate with the most inliers. Costs `n − 1` more
+/// source descriptions and `n` small matchings per pair; FPFH, invariant by construction, is
+/// not searched.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HeadingSearch {
@@ -249,6 +250,9 @@ pub struct HeadingSearch {
     pub num_headings: usize,
     /// RANSAC hypotheses of each heading's probe \[count\] (at least 1).
     pub probe_iterations: usize,
+    /// Voxels sampled from each cloud for the probes \[points\] (at least 1), seeded as
+    /// [`EvalConfig::sample_points`]; the full registration matches as configured.
+    pub probe_points: usize,
 }
 
 impl Default for EvalConfig {
@@ -304,9 +308,13 @@ impl EvalConfig {
                     "must be at least 2 (or no heading search)",
                 ));
             }
-            if h.probe_iterations == 0 {
+            if h.probe_iterations == 0 || h.probe_points == 0 {
                 return Err(Error::config(
-                    "heading_search.probe_iterations",
+                    if h.probe_points == 0 {
+                        "heading_search.probe_points"
+                    } else {
+                        "heading_search.probe_iterations"
+                    },
                     0,
                     "must be at least 1",
                 ));
@@ -662,8 +670,9 @@ pub fn register_described(
 }
 
 /// [`register_described`] over heading candidates of the source ([`HeadingSearch`]): each
-/// candidate is probed with `probe_iterations` hypotheses and without ICP, the one with the most
-/// inliers (the first on ties) is registered with `ransac` and `cfg`. The probes' time is added
+/// candidate is probed with `probe_iterations` hypotheses on `probe_points` sampled voxels per
+/// side and without ICP, the one with the most inliers (the first on ties) is registered with
+/// `ransac` and `cfg`. The probes' time is added
 /// to the result's matching, RANSAC and total times. One candidate is plain
 /// [`register_described`].
 pub fn register_searched(
@@ -682,6 +691,10 @@ pub fn register_searched(
     probe.max_iterations = search.probe_iterations.min(ransac.max_iterations);
     let probe_cfg = EvalConfig {
         icp: None,
+        sample_points: Some(
+            cfg.sample_points
+                .map_or(search.probe_points, |n| n.min(search.probe_points)),
+        ),
         ..cfg.clone()
     };
     let (mut matching, mut ransac_s) = (0.0, 0.0);

@@ -489,7 +489,8 @@ impl EvalReport {
                 r.criteria
             )
         };
-        let _ = write!(
+        let _ =
+            write!(
             s,
             "\nSettings: RANSAC {}; FPFH's RANSAC {}; {}; ICP {}; heading search {}. RR counts \
              every pair of the list: a pair that fails to load, describe or register is a \
@@ -509,9 +510,9 @@ impl EvalReport {
                 "off"
             },
             self.config.heading_search.map_or("off".to_string(), |h| format!(
-                "{} headings for the learned methods, {} probe hypotheses each (their time is in \
-                 the descriptor and registration columns)",
-                h.num_headings, h.probe_iterations
+                "{} headings for the learned methods, probes of {} hypotheses on {} voxels per \
+                 side (their time is in the descriptor and registration columns)",
+                h.num_headings, h.probe_iterations, h.probe_points
             )),
         );
         let _ = write!(

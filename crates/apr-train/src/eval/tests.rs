@@ -577,6 +577,7 @@ fn heading_search_registers_the_candidate_that_matches() {
     cfg.heading_search = Some(HeadingSearch {
         num_headings: 2,
         probe_iterations: 500,
+        probe_points: 1000,
     });
     for sources in [
         vec![wrong.clone(), right.clone()],
@@ -594,6 +595,7 @@ fn heading_search_registers_the_candidate_that_matches() {
     cfg.heading_search = Some(HeadingSearch {
         num_headings: 1,
         probe_iterations: 500,
+        probe_points: 1000,
     });
     let e = cfg.validate().unwrap_err().to_string();
     assert!(e.contains("heading_search.num_headings"), "{e}");
