@@ -529,11 +529,7 @@ impl PairRecord {
 
 /// A stream key of a pair's identity (sequence, t0, t1).
 fn pair_key(seed: u64, pair: &Pair, role: u64) -> u64 {
-    // FNV-1a over the name: stable across runs and platforms.
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in pair.sequence.as_bytes() {
-        h = (h ^ *b as u64).wrapping_mul(0x0000_0100_0000_01b3);
-    }
+    let h = turn::name_hash(&pair.sequence);
     derive(seed, Purpose::Evaluation, &[h, pair.t0, pair.t1, role])
 }
 
@@ -672,9 +668,8 @@ pub fn register_described(
 /// [`register_described`] over heading candidates of the source ([`HeadingSearch`]): each
 /// candidate is probed with `probe_iterations` hypotheses on `probe_points` sampled voxels per
 /// side and without ICP, the one with the most inliers (the first on ties) is registered with
-/// `ransac` and `cfg`. The probes' time is added
-/// to the result's matching, RANSAC and total times. One candidate is plain
-/// [`register_described`].
+/// `ransac` and `cfg`. The probes' time is added to the result's matching, RANSAC and total
+/// times. One candidate is plain [`register_described`].
 pub fn register_searched(
     sources: &[Arc<Described>],
     target: &Described,

@@ -40,8 +40,9 @@ impl<'a> Turned<'a> {
     }
 }
 
-/// FNV-1a of a sequence name (stable across runs and platforms).
-fn name_hash(name: &str) -> u64 {
+/// FNV-1a of a sequence name (stable across runs and platforms); also keys the evaluation's
+/// per-pair streams.
+pub(crate) fn name_hash(name: &str) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in name.as_bytes() {
         h = (h ^ *b as u64).wrapping_mul(0x0000_0100_0000_01b3);
