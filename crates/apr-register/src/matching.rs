@@ -1,7 +1,8 @@
 //! Correspondences in feature space, from any `N × D` `f32` descriptor matrix (FPFH's 33,
 //! learned 16–128), and the point sampling of the reference evaluations.
 //!
-//! * [`nearest_features`]: for each query row, the exact nearest reference row (squared L2).
+//! * [`nearest_features`]: for each query row, its nearest reference row (squared L2; see
+//!   below for the exact rule).
 //! * [`match_features`]: source → target nearest neighbours, optionally **mutual** (kept only
 //!   where the target's nearest source is the same point, Open3D's `mutual_filter`).
 //! * [`sample_uniform`], [`sample_weighted`]: the 5000 random points of FCGF_APR
@@ -10,13 +11,22 @@
 //! **Algorithm: blocked brute force, chosen by measurement** (docs/PERFORMANCE.md,
 //! `benches/register.rs`): a k-d tree in 33 dimensions visits a large part of the tree per
 //! query, while all-pairs distances are a matrix product: `‖a − b‖² = ‖a‖² + ‖b‖² − 2 a·b`,
-//! computed in register-blocked tiles (8 × 32 on AVX-512, 4 × 16 otherwise, selected at run
-//! time) and reduced to row and column minima on the fly, so one pass gives both directions
-//! of the mutual test. Descriptors are first centred on their common mean (distances do not
-//! change, cancellation does). The product is `f32`; every candidate within the `f32` error
-//! bound of the minimum is then re-ranked with the exact `f64` distance, ties going to the
-//! lower index. The result is the exact nearest neighbour except when two candidates are
-//! within about 1e-5 (relative) of each other *and* fall in the same tile lane.
+//! computed in register-blocked tiles (8 × 32 on AVX-512, 4 × 24 on AVX2 + FMA, 4 × 16
+//! otherwise, selected at run time) and reduced to row and column minima on the fly, so one
+//! pass gives both directions of the mutual test. Descriptors are first centred on their
+//! common mean (distances do not change, cancellation does).
+//!
+//! **The same answer on every CPU.** The neighbour is the argmin of one fixed `f32` formula,
+//! ties to the lower index: rows centred on the mean (accumulated in `f64`), squared norms
+//! summed in order, the dot product accumulated in order with one rounding per step (FMA),
+//! `(‖a‖² + ‖b‖²) − 2a·b`. Every kernel evaluates exactly these operations, so the tile shape
+//! and the instruction set do not change a single match (the unit tests check each kernel the
+//! CPU runs against a scalar reference, on real FPFH with its many near-ties). The formula's
+//! error is at most about `(2D + 4)·u·(‖a‖² + ‖b‖²)` (u = 2⁻²⁴), so the chosen row is the exact
+//! nearest up to that margin; the reported distance is recomputed exactly (`f64`). An earlier
+//! version re-ranked near-ties by the exact distance among the tile lanes' winners, which made
+//! the answer depend on the lane width: FPFH registration on KITTI changed by a pair per bin
+//! between AVX-512 and AVX2 machines.
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -324,7 +334,8 @@ struct Prepared {
     dim: usize,
     /// Query rows, centred, padded with zero rows to a multiple of `ROWS_PER_TASK`.
     a: Vec<f32>,
-    /// The same rows packed for the AVX-512 kernel: groups of 8 rows laid out `[d][row]`.
+    /// The same rows packed for the SIMD kernels: groups of `mr` rows laid out `[d][row]`
+    /// (empty for the portable kernel).
     a_packed: Vec<f32>,
     a_norm: Vec<f32>,
     num_a: usize,
@@ -334,7 +345,7 @@ struct Prepared {
     num_b: usize,
 }
 
-fn prepare(a: FeatureView<'_>, b: FeatureView<'_>, nr: usize) -> Prepared {
+fn prepare(a: FeatureView<'_>, b: FeatureView<'_>, mr: usize, nr: usize) -> Prepared {
     let dim = a.dim;
     let mut mean = vec![0f64; dim];
     for row in a.data.chunks_exact(dim).chain(b.data.chunks_exact(dim)) {
@@ -358,12 +369,13 @@ fn prepare(a: FeatureView<'_>, b: FeatureView<'_>, nr: usize) -> Prepared {
         a_norm[i] = s;
     }
     let mut a_packed = Vec::new();
-    if nr == 32 {
+    if mr > 0 {
+        debug_assert_eq!(ROWS_PER_TASK % mr, 0);
         a_packed = vec![0f32; padded_a * dim];
         for i in 0..padded_a {
-            let (g, r) = (i / 8, i % 8);
+            let (g, r) = (i / mr, i % mr);
             for d in 0..dim {
-                a_packed[(g * dim + d) * 8 + r] = ac[i * dim + d];
+                a_packed[(g * dim + d) * mr + r] = ac[i * dim + d];
             }
         }
     }
@@ -393,8 +405,8 @@ fn prepare(a: FeatureView<'_>, b: FeatureView<'_>, nr: usize) -> Prepared {
     }
 }
 
-/// Per-task output: for each of its rows the best per lane, and for every reference column
-/// the best row of this task.
+/// Per-task output: for each of its rows the best per lane (the first on ties), and for every
+/// reference column the best row of this task (the first on ties).
 struct TaskOut {
     row_best_d: Vec<f32>,
     row_best_i: Vec<u32>,
@@ -403,7 +415,7 @@ struct TaskOut {
 }
 
 #[inline(always)]
-fn task_kernel<const MR: usize, const NR: usize, const COLS: bool, const FMA: bool>(
+fn task_kernel<const MR: usize, const NR: usize, const COLS: bool>(
     p: &Prepared,
     task: usize,
 ) -> TaskOut {
@@ -435,11 +447,8 @@ fn task_kernel<const MR: usize, const NR: usize, const COLS: bool, const FMA: bo
                 for r in 0..MR {
                     let av = arows[r * dim + d];
                     for l in 0..NR {
-                        acc[r][l] = if FMA {
-                            av.mul_add(bv[l], acc[r][l])
-                        } else {
-                            av * bv[l] + acc[r][l]
-                        };
+                        // One rounding per step, as the FMA kernels.
+                        acc[r][l] = av.mul_add(bv[l], acc[r][l]);
                     }
                 }
             }
@@ -616,13 +625,140 @@ fn task_avx512<const COLS: bool>(p: &Prepared, task: usize) -> TaskOut {
     }
 }
 
+/// Bounds-checked 8-lane loads and stores for the AVX2 kernel.
+#[cfg(target_arch = "x86_64")]
+mod lanes8 {
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(super) fn load_ps(s: &[f32]) -> __m256 {
+        let s = &s[..8];
+        // SAFETY: `s` holds 8 floats; the load is unaligned.
+        unsafe { _mm256_loadu_ps(s.as_ptr()) }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(super) fn store_ps(s: &mut [f32], v: __m256) {
+        let s = &mut s[..8];
+        // SAFETY: `s` holds 8 floats; the store is unaligned.
+        unsafe { _mm256_storeu_ps(s.as_mut_ptr(), v) }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(super) fn load_epi32(s: &[u32]) -> __m256i {
+        let s = &s[..8];
+        // SAFETY: `s` holds 8 u32; the load is unaligned.
+        unsafe { _mm256_loadu_si256(s.as_ptr().cast()) }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(super) fn store_epi32(s: &mut [u32], v: __m256i) {
+        let s = &mut s[..8];
+        // SAFETY: `s` holds 8 u32; the store is unaligned.
+        unsafe { _mm256_storeu_si256(s.as_mut_ptr().cast(), v) }
+    }
+}
+
+/// Query rows per AVX2 register tile.
+const AVX2_MR: usize = 4;
+/// Reference columns per AVX2 register tile (three `ymm` vectors).
+const AVX2_NR: usize = 24;
+
+/// The AVX2 task: 4 × 24 register tiles (12 `ymm` accumulators, three column loads and one
+/// broadcast per feature dimension: 16 registers), epilogue in vector form.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn task_avx2<const COLS: bool>(p: &Prepared, task: usize) -> TaskOut {
-    task_kernel::<4, 16, COLS, true>(p, task)
+    use lanes8::*;
+    use std::arch::x86_64::*;
+    const MR: usize = AVX2_MR;
+    const NR: usize = AVX2_NR;
+    const V: usize = NR / 8;
+    let dim = p.dim;
+    let num_panels = p.b_norm.len() / NR;
+    let row0 = task * ROWS_PER_TASK;
+    let mut row_best_d = vec![f32::INFINITY; ROWS_PER_TASK * NR];
+    let mut row_best_i = vec![0u32; ROWS_PER_TASK * NR];
+    let (mut col_best_d, mut col_best_i) = if COLS {
+        (
+            vec![f32::INFINITY; num_panels * NR],
+            vec![0u32; num_panels * NR],
+        )
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let a_packed = &p.a_packed[row0 * dim..(row0 + ROWS_PER_TASK) * dim];
+    let a_norm = &p.a_norm[row0..row0 + ROWS_PER_TASK];
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let minus2 = _mm256_set1_ps(-2.0);
+    for pi in 0..num_panels {
+        let panel = &p.panels[pi * dim * NR..(pi + 1) * dim * NR];
+        let mut bn = [_mm256_setzero_ps(); V];
+        let mut col_idx = [_mm256_setzero_si256(); V];
+        for v in 0..V {
+            bn[v] = load_ps(&p.b_norm[pi * NR + 8 * v..]);
+            col_idx[v] = _mm256_add_epi32(lane, _mm256_set1_epi32((pi * NR + 8 * v) as i32));
+        }
+        let mut cbd = [_mm256_set1_ps(f32::INFINITY); V];
+        let mut cbi = [_mm256_setzero_si256(); V];
+        for r0 in (0..ROWS_PER_TASK).step_by(MR) {
+            let group = &a_packed[r0 * dim..(r0 + MR) * dim];
+            let mut c = [[_mm256_setzero_ps(); V]; MR];
+            for (b, a) in panel.chunks_exact(NR).zip(group.chunks_exact(MR)) {
+                let a: &[f32; MR] = a.try_into().expect("MR rows");
+                let b0 = load_ps(b);
+                let b1 = load_ps(&b[8..]);
+                let b2 = load_ps(&b[16..]);
+                for r in 0..MR {
+                    let av = _mm256_set1_ps(a[r]);
+                    c[r][0] = _mm256_fmadd_ps(av, b0, c[r][0]);
+                    c[r][1] = _mm256_fmadd_ps(av, b1, c[r][1]);
+                    c[r][2] = _mm256_fmadd_ps(av, b2, c[r][2]);
+                }
+            }
+            for r in 0..MR {
+                let an = _mm256_set1_ps(a_norm[r0 + r]);
+                let rb = (r0 + r) * NR;
+                let ri = _mm256_set1_epi32((row0 + r0 + r) as i32);
+                for v in 0..V {
+                    let d = _mm256_fmadd_ps(c[r][v], minus2, _mm256_add_ps(an, bn[v]));
+                    let o = rb + 8 * v;
+                    let best = load_ps(&row_best_d[o..]);
+                    let m = _mm256_cmp_ps::<_CMP_LT_OQ>(d, best);
+                    if _mm256_movemask_ps(m) != 0 {
+                        let i = load_epi32(&row_best_i[o..]);
+                        store_ps(&mut row_best_d[o..], _mm256_blendv_ps(best, d, m));
+                        let mi = _mm256_castps_si256(m);
+                        store_epi32(&mut row_best_i[o..], _mm256_blendv_epi8(i, col_idx[v], mi));
+                    }
+                    if COLS {
+                        let k = _mm256_cmp_ps::<_CMP_LT_OQ>(d, cbd[v]);
+                        cbd[v] = _mm256_blendv_ps(cbd[v], d, k);
+                        cbi[v] = _mm256_blendv_epi8(cbi[v], ri, _mm256_castps_si256(k));
+                    }
+                }
+            }
+        }
+        if COLS {
+            for v in 0..V {
+                store_ps(&mut col_best_d[pi * NR + 8 * v..], cbd[v]);
+                store_epi32(&mut col_best_i[pi * NR + 8 * v..], cbi[v]);
+            }
+        }
+    }
+    TaskOut {
+        row_best_d,
+        row_best_i,
+        col_best_d,
+        col_best_i,
+    }
 }
 
-#[derive(Clone, Copy, PartialEq, Eq)]
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
 enum Isa {
     Avx512,
     Avx2,
@@ -652,7 +788,7 @@ fn run_task<const COLS: bool>(isa: Isa, p: &Prepared, task: usize) -> TaskOut {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: avx2 and fma were detected at run time by `detect_isa`.
         Isa::Avx2 => unsafe { task_avx2::<COLS>(p, task) },
-        _ => task_kernel::<4, 16, COLS, false>(p, task),
+        _ => task_kernel::<4, 16, COLS>(p, task),
     }
 }
 
@@ -667,36 +803,33 @@ fn exact_dist(a: &[f32], b: &[f32]) -> f64 {
         .sum()
 }
 
-/// Picks, among `(approx, index)` candidates, the exact nearest (ties → lower index).
-fn rerank(
-    query: &[f32],
-    reference: FeatureView<'_>,
-    q_norm: f32,
-    ref_norm: &[f32],
-    cands: &mut Vec<(f32, u32)>,
-) -> FeatureNeighbor {
-    let dim = reference.dim as f32;
-    let best = cands.iter().map(|c| c.0).fold(f32::INFINITY, f32::min);
-    // Error bound of ‖a‖² + ‖b‖² − 2a·b in f32 is about (2D + 4)·ε·(‖a‖² + ‖b‖²) per value; a
-    // candidate can only be the true minimum when within twice that of the best.
-    let tol = |j: u32| 4.0 * (2.0 * dim + 4.0) * f32::EPSILON * (q_norm + ref_norm[j as usize]);
-    cands.retain(|c| c.0 <= best + 2.0 * tol(c.1) + f32::MIN_POSITIVE);
-    let mut out = FeatureNeighbor {
-        index: u32::MAX,
-        distance_sq: f32::INFINITY,
-    };
-    let mut best_exact = f64::INFINITY;
-    for &(_, j) in cands.iter() {
-        let d = exact_dist(query, reference.row(j as usize));
-        if d < best_exact || (d == best_exact && j < out.index) {
-            best_exact = d;
-            out = FeatureNeighbor {
-                index: j,
-                distance_sq: d as f32,
-            };
+/// The winner among one query's lanes `(approximate distance, index)`: the smallest
+/// distance, ties to the lower index; its distance is then recomputed exactly (f64).
+fn resolve(query: &[f32], reference: FeatureView<'_>, lanes: &[(f32, u32)]) -> FeatureNeighbor {
+    let n = reference.len() as u32;
+    let best = lanes
+        .iter()
+        .filter(|l| l.1 < n)
+        .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+        .copied();
+    let j = match best {
+        Some((d, j)) if d.is_finite() => j,
+        // Only when every approximate distance overflowed: the exact nearest over all rows.
+        _ => {
+            let mut out = (f64::INFINITY, 0u32);
+            for j in 0..n {
+                let d = exact_dist(query, reference.row(j as usize));
+                if d < out.0 {
+                    out = (d, j);
+                }
+            }
+            out.1
         }
+    };
+    FeatureNeighbor {
+        index: j,
+        distance_sq: exact_dist(query, reference.row(j as usize)) as f32,
     }
-    out
 }
 
 fn brute_force(
@@ -704,9 +837,22 @@ fn brute_force(
     b: FeatureView<'_>,
     cols: bool,
 ) -> (Vec<FeatureNeighbor>, Vec<FeatureNeighbor>) {
-    let isa = detect_isa();
-    let nr = if isa == Isa::Avx512 { 32 } else { 16 };
-    let p = prepare(a, b, nr);
+    brute_force_on(detect_isa(), a, b, cols)
+}
+
+/// [`brute_force`] on a given kernel; `isa` must be supported by this CPU.
+fn brute_force_on(
+    isa: Isa,
+    a: FeatureView<'_>,
+    b: FeatureView<'_>,
+    cols: bool,
+) -> (Vec<FeatureNeighbor>, Vec<FeatureNeighbor>) {
+    let (mr, nr) = match isa {
+        Isa::Avx512 => (8, 32),
+        Isa::Avx2 => (AVX2_MR, AVX2_NR),
+        Isa::Portable => (0, 16),
+    };
+    let p = prepare(a, b, mr, nr);
     let num_tasks = p.num_a.div_ceil(ROWS_PER_TASK);
     let outs: Vec<TaskOut> = (0..num_tasks)
         .into_par_iter()
@@ -721,21 +867,12 @@ fn brute_force(
     let rows: Vec<FeatureNeighbor> = (0..p.num_a)
         .into_par_iter()
         .with_min_len(256)
-        .map_init(Vec::new, |cands, i| {
+        .map_init(Vec::new, |lanes, i| {
             let (t, r) = (i / ROWS_PER_TASK, i % ROWS_PER_TASK);
             let o = &outs[t];
-            cands.clear();
-            for l in 0..nr {
-                let j = o.row_best_i[r * nr + l];
-                if (j as usize) < p.num_b && o.row_best_d[r * nr + l].is_finite() {
-                    cands.push((o.row_best_d[r * nr + l], j));
-                }
-            }
-            if cands.is_empty() {
-                // Only when every approximate distance overflowed: fall back to all columns.
-                cands.extend((0..p.num_b as u32).map(|j| (0.0, j)));
-            }
-            rerank(a.row(i), b, p.a_norm[i], &p.b_norm, cands)
+            lanes.clear();
+            lanes.extend((0..nr).map(|l| (o.row_best_d[r * nr + l], o.row_best_i[r * nr + l])));
+            resolve(a.row(i), b, lanes)
         })
         .collect();
     if !cols {
@@ -744,18 +881,10 @@ fn brute_force(
     let cols: Vec<FeatureNeighbor> = (0..p.num_b)
         .into_par_iter()
         .with_min_len(256)
-        .map_init(Vec::new, |cands, j| {
-            cands.clear();
-            for o in &outs {
-                let i = o.col_best_i[j];
-                if (i as usize) < p.num_a && o.col_best_d[j].is_finite() {
-                    cands.push((o.col_best_d[j], i));
-                }
-            }
-            if cands.is_empty() {
-                cands.extend((0..p.num_a as u32).map(|i| (0.0, i)));
-            }
-            rerank(b.row(j), a, p.b_norm[j], &p.a_norm, cands)
+        .map_init(Vec::new, |lanes, j| {
+            lanes.clear();
+            lanes.extend(outs.iter().map(|o| (o.col_best_d[j], o.col_best_i[j])));
+            resolve(b.row(j), a, lanes)
         })
         .collect();
     (rows, cols)
@@ -794,26 +923,172 @@ mod tests {
             .collect()
     }
 
-    #[test]
-    fn nearest_equals_f64_brute_force_for_many_dimensions() {
-        for (dim, na, nb) in [(33, 700, 650), (16, 300, 1000), (128, 257, 99), (5, 1, 1)] {
-            let a = fpfh_like(na, dim, dim as u64);
-            let b = fpfh_like(nb, dim, 100 + dim as u64);
-            let va = FeatureView::new(&a, dim).unwrap();
-            let vb = FeatureView::new(&b, dim).unwrap();
-            let got = nearest_features(va, vb).unwrap();
-            let want = brute(&a, &b, dim);
-            for (g, w) in got.iter().zip(&want) {
-                assert_eq!(g.index, w.0, "dim {dim}");
-                assert!((g.distance_sq as f64 - w.1).abs() <= 1e-6 * w.1.max(1.0));
-            }
-            let (fwd, back) = nearest_features_both(va, vb).unwrap();
-            assert_eq!(fwd, got);
-            let want_back = brute(&b, &a, dim);
-            for (g, w) in back.iter().zip(&want_back) {
-                assert_eq!(g.index, w.0, "dim {dim} backward");
+    /// The specification of the kernels, one pair at a time: rows centred on the common mean
+    /// (f64, rounded), squared norms summed in f32, the dot product accumulated with one
+    /// rounding per step (FMA), `(‖a‖² + ‖b‖²) − 2a·b`; the smallest, ties to the lower index.
+    fn reference_argmin(a: &[f32], b: &[f32], dim: usize) -> (Vec<u32>, Vec<u32>) {
+        let mut mean = vec![0f64; dim];
+        for row in a.chunks_exact(dim).chain(b.chunks_exact(dim)) {
+            for (m, v) in mean.iter_mut().zip(row) {
+                *m += *v as f64;
             }
         }
+        let total = (a.len() / dim + b.len() / dim) as f64;
+        let mean: Vec<f32> = mean.iter().map(|m| (m / total) as f32).collect();
+        let centre = |x: &[f32]| -> Vec<Vec<f32>> {
+            x.chunks_exact(dim)
+                .map(|r| r.iter().zip(&mean).map(|(v, m)| v - m).collect())
+                .collect()
+        };
+        let (ca, cb) = (centre(a), centre(b));
+        let norm = |r: &[f32]| {
+            let mut s = 0f32;
+            for v in r {
+                s += v * v;
+            }
+            s
+        };
+        let (na, nb): (Vec<f32>, Vec<f32>) = (
+            ca.iter().map(|r| norm(r)).collect(),
+            cb.iter().map(|r| norm(r)).collect(),
+        );
+        let dist = |x: &[f32], nx: f32, y: &[f32], ny: f32| {
+            let mut acc = 0f32;
+            for (u, v) in x.iter().zip(y) {
+                acc = u.mul_add(*v, acc);
+            }
+            (nx + ny) - 2.0 * acc
+        };
+        let argmin = |q: &[f32], nq: f32, refs: &[Vec<f32>], nr: &[f32]| {
+            let mut best = (f32::INFINITY, 0u32);
+            for (j, r) in refs.iter().enumerate() {
+                let d = dist(q, nq, r, nr[j]);
+                if d < best.0 {
+                    best = (d, j as u32);
+                }
+            }
+            best.1
+        };
+        (
+            ca.iter()
+                .zip(&na)
+                .map(|(q, &n)| argmin(q, n, &cb, &nb))
+                .collect(),
+            cb.iter()
+                .zip(&nb)
+                .map(|(q, &n)| argmin(q, n, &ca, &na))
+                .collect(),
+        )
+    }
+
+    fn isas() -> Vec<Isa> {
+        let mut isas = vec![Isa::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                isas.push(Isa::Avx2);
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                isas.push(Isa::Avx512);
+            }
+        }
+        isas
+    }
+
+    /// Every kernel this CPU runs gives the reference's neighbours, index for index, in both
+    /// directions; the reported distances are exact; the chosen neighbours are the exact (f64)
+    /// nearest up to the f32 error bound of the formula.
+    fn check_kernels(a: &[f32], b: &[f32], dim: usize) {
+        let va = FeatureView::new(a, dim).unwrap();
+        let vb = FeatureView::new(b, dim).unwrap();
+        let (want_fwd, want_back) = reference_argmin(a, b, dim);
+        let exact_fwd = brute(a, b, dim);
+        let row = |x: &'_ [f32], i: u32| x[i as usize * dim..][..dim].to_vec();
+        for isa in isas() {
+            let (fwd, back) = brute_force_on(isa, va, vb, true);
+            let fi: Vec<u32> = fwd.iter().map(|n| n.index).collect();
+            let bi: Vec<u32> = back.iter().map(|n| n.index).collect();
+            assert_eq!(fi, want_fwd, "{isa:?} dim {dim} forward");
+            assert_eq!(bi, want_back, "{isa:?} dim {dim} backward");
+            let (only_fwd, _) = brute_force_on(isa, va, vb, false);
+            assert_eq!(only_fwd, fwd, "{isa:?} dim {dim}: one direction");
+            for (i, g) in fwd.iter().enumerate() {
+                let q = row(a, i as u32);
+                let r = row(b, g.index);
+                let chosen = exact_dist(&q, &r);
+                assert!((g.distance_sq as f64 - chosen).abs() <= 1e-6 * chosen.max(1.0));
+                let scale: f64 = q.iter().chain(&r).map(|v| (*v as f64).powi(2)).sum();
+                let bound = 4.0 * (2.0 * dim as f64 + 4.0) * f32::EPSILON as f64 * scale;
+                assert!(
+                    chosen - exact_fwd[i].1 <= bound,
+                    "{isa:?} row {i}: {chosen} against {}",
+                    exact_fwd[i].1
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn every_kernel_computes_the_reference_argmin() {
+        // Sizes that leave partial tiles and panels for every kernel.
+        for (dim, na, nb) in [
+            (33, 700, 650),
+            (16, 300, 1000),
+            (128, 257, 99),
+            (32, 517, 389),
+            (7, 5, 3),
+            (5, 1, 1),
+        ] {
+            let a = fpfh_like(na, dim, dim as u64);
+            let b = fpfh_like(nb, dim, 100 + dim as u64);
+            check_kernels(&a, &b, dim);
+        }
+        // Near-ties far below the f32 error of the formula (large norms, rows that differ by
+        // 1e-3 in one bin) and exact ties: the kernels must still agree with the reference.
+        let dim = 33;
+        let base = fpfh_like(60, dim, 5);
+        let mut b = Vec::new();
+        for (k, row) in base.chunks_exact(dim).enumerate() {
+            for copy in 0..5 {
+                let mut r: Vec<f32> = row.iter().map(|v| v * 40.0).collect();
+                r[(k + copy) % dim] += 1e-3 * (copy % 3) as f32;
+                b.extend(r);
+            }
+        }
+        let a = b[..40 * dim].to_vec();
+        check_kernels(&a, &b, dim);
+    }
+
+    /// Real FPFH descriptors have exact ties and many near-ties (flat ground gives nearly
+    /// equal histograms): every kernel must still give the reference's neighbours, so that a
+    /// pipeline's result does not depend on the CPU it runs on.
+    #[test]
+    fn every_kernel_computes_the_reference_argmin_on_real_fpfh_of_kitti() {
+        let load = |frame: usize| {
+            let p = format!(
+                "{}/../../../shared/data/kitti-00/sequences/00/velodyne/{frame:06}.bin",
+                env!("CARGO_MANIFEST_DIR")
+            );
+            let path = std::path::Path::new(&p);
+            if !path.is_file() {
+                return None;
+            }
+            let raw = apr_cloud::io::read_kitti_bin(path).unwrap();
+            Some(apr_cloud::voxel::voxel_downsample(&raw, 0.3).unwrap())
+        };
+        let (Some(src), Some(tgt)) = (load(10), load(0)) else {
+            println!("SKIPPED: ../shared/data/kitti-00 not found");
+            return;
+        };
+        let (ncfg, fcfg) = (crate::NormalConfig::default(), crate::FpfhConfig::default());
+        let (_, fs) = crate::compute_normals_and_fpfh(src.positions(), &ncfg, &fcfg).unwrap();
+        let (_, ft) = crate::compute_normals_and_fpfh(tgt.positions(), &ncfg, &fcfg).unwrap();
+        // A subsample keeps the scalar reference fast in debug builds.
+        let sub: Vec<usize> = (0..fs.len().min(ft.len())).step_by(9).collect();
+        let (fs, ft) = (fs.select(&sub), ft.select(&sub));
+        check_kernels(fs.as_slice(), ft.as_slice(), fs.dim());
     }
 
     #[test]
