@@ -123,16 +123,34 @@ pub struct Args {
     #[arg(long, value_name = "SEED")]
     pub turn_seed: Option<u64>,
     /// Test-time heading search for the learned encoders: describe each source scan under N
-    /// headings (360°/N apart), probe each with a short RANSAC and register the best
-    /// (`apr_train::eval::HeadingSearch`). FPFH is not searched.
+    /// headings (360°/N apart; 12 keeps every heading within 15° of one tried), score each
+    /// (`--heading-probe`), fully register the best `--heading-finalists` and keep the one with
+    /// the most RANSAC inliers (`apr_train::eval::HeadingSearch`). FPFH is not searched.
     #[arg(long, value_name = "N")]
     pub heading_search: Option<usize>,
-    /// RANSAC hypotheses of each heading's probe (with `--heading-search`).
+    /// RANSAC hypotheses of each heading's probe (with `--heading-probe ransac`).
     #[arg(long, default_value_t = 100_000, value_name = "N")]
     pub heading_probe_iterations: usize,
-    /// Voxels sampled from each cloud for each heading's probe (with `--heading-search`).
+    /// Voxels sampled for each heading's probe: from the source (mutual) or from each cloud
+    /// (ransac).
     #[arg(long, default_value_t = 3_000, value_name = "N")]
     pub heading_probe_points: usize,
+    /// Headings with the best probe scores that get the full registration; the one with the
+    /// most RANSAC inliers wins (with `--heading-search`; N is the exhaustive search).
+    #[arg(long, default_value_t = 2, value_name = "K")]
+    pub heading_finalists: usize,
+    /// How each heading is scored before the finalists are chosen (with `--heading-search`).
+    #[arg(long, value_enum, default_value_t = HeadingProbeArg::Mutual)]
+    pub heading_probe: HeadingProbeArg,
+}
+
+/// `--heading-probe`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum HeadingProbeArg {
+    /// Inliers of a short RANSAC on sampled voxels of both sides.
+    Ransac,
+    /// Mutual feature-space nearest neighbours between sampled source voxels and the target.
+    Mutual,
 }
 
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
@@ -764,6 +782,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         num_headings: n,
         probe_iterations: args.heading_probe_iterations,
         probe_points: args.heading_probe_points,
+        finalists: args.heading_finalists,
+        probe: match args.heading_probe {
+            HeadingProbeArg::Ransac => apr_train::eval::HeadingProbe::Ransac,
+            HeadingProbeArg::Mutual => apr_train::eval::HeadingProbe::MutualMatches,
+        },
     });
     eprintln!(
         "{} pairs from {}, {} methods; writing into {}",

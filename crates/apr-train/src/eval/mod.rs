@@ -253,6 +253,28 @@ pub struct HeadingSearch {
     /// Voxels sampled from each cloud for the probes \[points\] (at least 1), seeded as
     /// [`EvalConfig::sample_points`]; the full registration matches as configured.
     pub probe_points: usize,
+    /// Headings with the best probe scores that get the full registration \[count\] (at
+    /// least 1); the one whose full RANSAC finds the most inliers wins. Each finalist costs
+    /// one full registration; `num_headings` finalists is the exhaustive search.
+    pub finalists: usize,
+    /// How each heading is scored before the finalists are chosen.
+    pub probe: HeadingProbe,
+}
+
+/// The score of one heading candidate in a [`HeadingSearch`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadingProbe {
+    /// Inliers of a `probe_iterations` RANSAC on `probe_points` sampled voxels of each side.
+    /// Weak at low inlier ratios: with a few per cent of correct matches (and fewer still
+    /// between two samples) 100 000 hypotheses rarely hold four correct ones.
+    Ransac,
+    /// Mutual nearest neighbours in feature space between `probe_points` sampled source voxels
+    /// and every target voxel (the default): no RANSAC, so it does not need the millions of
+    /// hypotheses that low inlier ratios take; descriptors computed under the right heading
+    /// agree with the target's more often.
+    #[default]
+    MutualMatches,
 }
 
 impl Default for EvalConfig {
@@ -306,6 +328,13 @@ impl EvalConfig {
                     "heading_search.num_headings",
                     h.num_headings,
                     "must be at least 2 (or no heading search)",
+                ));
+            }
+            if h.finalists == 0 {
+                return Err(Error::config(
+                    "heading_search.finalists",
+                    0,
+                    "must be at least 1",
                 ));
             }
             if h.probe_iterations == 0 || h.probe_points == 0 {
@@ -667,9 +696,10 @@ pub fn register_described(
 
 /// [`register_described`] over heading candidates of the source ([`HeadingSearch`]): each
 /// candidate is probed with `probe_iterations` hypotheses on `probe_points` sampled voxels per
-/// side and without ICP, the one with the most inliers (the first on ties) is registered with
-/// `ransac` and `cfg`. The probes' time is added to the result's matching, RANSAC and total
-/// times. One candidate is plain [`register_described`].
+/// side and without ICP; the `finalists` candidates with the most probe inliers (the earlier on
+/// ties) are registered with `ransac` and `cfg`, and the one with the most RANSAC inliers wins
+/// (the better-probed on ties). The probes' and the losing finalists' time is added to the
+/// result's matching, RANSAC and total times. One candidate is plain [`register_described`].
 pub fn register_searched(
     sources: &[Arc<Described>],
     target: &Described,
@@ -693,29 +723,106 @@ pub fn register_searched(
         ..cfg.clone()
     };
     let (mut matching, mut ransac_s) = (0.0, 0.0);
-    let mut best: Option<(usize, usize)> = None;
-    for (k, s) in sources.iter().enumerate() {
-        if let Ok(r) = register_described(s, target, pair, &probe, &probe_cfg, None) {
-            matching += r.matching_seconds;
-            ransac_s += r.ransac_seconds;
-            if best.is_none_or(|(n, _)| r.ransac.num_inliers > n) {
-                best = Some((r.ransac.num_inliers, k));
+    // (probe score, candidate), best first; failed probes rank last.
+    let mut ranked: Vec<(usize, usize)> = match search.probe {
+        HeadingProbe::Ransac => sources
+            .iter()
+            .enumerate()
+            .map(
+                |(k, s)| match register_described(s, target, pair, &probe, &probe_cfg, None) {
+                    Ok(r) => {
+                        matching += r.matching_seconds;
+                        ransac_s += r.ransac_seconds;
+                        (r.ransac.num_inliers, k)
+                    }
+                    Err(_) => (0, k),
+                },
+            )
+            .collect(),
+        HeadingProbe::MutualMatches => {
+            let t_match = Instant::now();
+            let scores = sources
+                .iter()
+                .enumerate()
+                .map(|(k, s)| (mutual_matches(s, target, pair, cfg, search.probe_points), k))
+                .collect();
+            matching += t_match.elapsed().as_secs_f64();
+            scores
+        }
+    };
+    ranked.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    let mut best: Option<PairRegistration> = None;
+    let mut first_failure: Option<Box<RegistrationFailure>> = None;
+    for &(_, k) in ranked.iter().take(search.finalists.max(1)) {
+        match register_described(&sources[k], target, pair, ransac, cfg, truth) {
+            Ok(r) => {
+                matching += r.matching_seconds;
+                ransac_s += r.ransac_seconds;
+                if best
+                    .as_ref()
+                    .is_none_or(|b| r.ransac.num_inliers > b.ransac.num_inliers)
+                {
+                    best = Some(r);
+                }
+            }
+            Err(f) => {
+                first_failure.get_or_insert(f);
             }
         }
     }
-    let probes = t.elapsed().as_secs_f64();
-    let k = best.map_or(0, |(_, k)| k);
-    match register_described(&sources[k], target, pair, ransac, cfg, truth) {
-        Ok(mut r) => {
-            r.seconds += probes;
-            r.matching_seconds += matching;
-            r.ransac_seconds += ransac_s;
+    let seconds = t.elapsed().as_secs_f64();
+    match best {
+        Some(mut r) => {
+            r.seconds = seconds;
+            r.matching_seconds = matching;
+            r.ransac_seconds = ransac_s;
             Ok(r)
         }
-        Err(mut f) => {
-            f.seconds += probes;
+        None => {
+            let mut f = first_failure.expect("at least one finalist ran");
+            f.seconds = seconds;
             Err(f)
         }
+    }
+}
+
+/// Mutual nearest neighbours in feature space between `num` sampled voxels of `source`
+/// (seeded as [`register_described`]'s source sample) and every voxel of `target`; 0 when
+/// either side is empty or the features do not fit.
+fn mutual_matches(
+    source: &Described,
+    target: &Described,
+    pair: &Pair,
+    cfg: &EvalConfig,
+    num: usize,
+) -> usize {
+    if source.points.is_empty() || target.points.is_empty() {
+        return 0;
+    }
+    let Ok(idx) = apr_register::sample_uniform(
+        source.points.len(),
+        num.min(source.points.len()),
+        pair_key(cfg.sample_seed, pair, 0),
+    ) else {
+        return 0;
+    };
+    let mut f = Vec::with_capacity(idx.len() * source.dim);
+    for &i in &idx {
+        f.extend_from_slice(&source.features[i * source.dim..(i + 1) * source.dim]);
+    }
+    let (Ok(sv), Ok(tv)) = (
+        FeatureView::new(&f, source.dim),
+        FeatureView::new(&target.features, target.dim),
+    ) else {
+        return 0;
+    };
+    match apr_register::nearest_features_both(sv, tv) {
+        Ok((fwd, back)) => fwd
+            .iter()
+            .enumerate()
+            .filter(|(i, n)| back[n.index as usize].index as usize == *i)
+            .count(),
+        Err(_) => 0,
     }
 }
 

@@ -578,24 +578,44 @@ fn heading_search_registers_the_candidate_that_matches() {
         num_headings: 2,
         probe_iterations: 500,
         probe_points: 1000,
+        finalists: 1,
+        probe: HeadingProbe::Ransac,
     });
-    for sources in [
-        vec![wrong.clone(), right.clone()],
-        vec![right.clone(), wrong.clone()],
+    for (finalists, probe) in [
+        (1, HeadingProbe::Ransac),
+        (2, HeadingProbe::Ransac),
+        (5, HeadingProbe::Ransac),
+        (1, HeadingProbe::MutualMatches),
+        (2, HeadingProbe::MutualMatches),
     ] {
-        let r = register_searched(&sources, &target, &p, &cfg.ransac, &cfg, Some(&truth)).unwrap();
-        assert!(
-            ok(&r),
-            "{:?}",
-            apr_register::pose_error(&r.estimate, &truth)
-        );
-        assert!(r.truth_inlier_ratio.unwrap() > 0.9);
+        let h = cfg.heading_search.as_mut().unwrap();
+        h.finalists = finalists;
+        h.probe = probe;
+        for sources in [
+            vec![wrong.clone(), right.clone()],
+            vec![right.clone(), wrong.clone()],
+        ] {
+            let r =
+                register_searched(&sources, &target, &p, &cfg.ransac, &cfg, Some(&truth)).unwrap();
+            assert!(
+                ok(&r),
+                "{finalists} finalists, {probe:?}: {:?}",
+                apr_register::pose_error(&r.estimate, &truth)
+            );
+            assert!(r.truth_inlier_ratio.unwrap() > 0.9);
+            assert!(r.seconds >= r.matching_seconds + r.ransac_seconds);
+        }
     }
     // Bad settings are named.
+    cfg.heading_search.as_mut().unwrap().finalists = 0;
+    let e = cfg.validate().unwrap_err().to_string();
+    assert!(e.contains("heading_search.finalists"), "{e}");
     cfg.heading_search = Some(HeadingSearch {
         num_headings: 1,
         probe_iterations: 500,
         probe_points: 1000,
+        finalists: 1,
+        probe: HeadingProbe::Ransac,
     });
     let e = cfg.validate().unwrap_err().to_string();
     assert!(e.contains("heading_search.num_headings"), "{e}");
