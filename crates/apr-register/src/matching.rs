@@ -414,6 +414,20 @@ struct TaskOut {
     col_best_i: Vec<u32>,
 }
 
+impl TaskOut {
+    /// Nothing seen yet, for `nr` lanes and `num_panels` reference panels (the column minima
+    /// only when `cols`).
+    fn new(nr: usize, num_panels: usize, cols: bool) -> TaskOut {
+        let num_cols = if cols { num_panels * nr } else { 0 };
+        TaskOut {
+            row_best_d: vec![f32::INFINITY; ROWS_PER_TASK * nr],
+            row_best_i: vec![0; ROWS_PER_TASK * nr],
+            col_best_d: vec![f32::INFINITY; num_cols],
+            col_best_i: vec![0; num_cols],
+        }
+    }
+}
+
 #[inline(always)]
 fn task_kernel<const MR: usize, const NR: usize, const COLS: bool>(
     p: &Prepared,
@@ -422,16 +436,12 @@ fn task_kernel<const MR: usize, const NR: usize, const COLS: bool>(
     let dim = p.dim;
     let num_panels = p.b_norm.len() / NR;
     let row0 = task * ROWS_PER_TASK;
-    let mut row_best_d = vec![f32::INFINITY; ROWS_PER_TASK * NR];
-    let mut row_best_i = vec![0u32; ROWS_PER_TASK * NR];
-    let (mut col_best_d, mut col_best_i) = if COLS {
-        (
-            vec![f32::INFINITY; num_panels * NR],
-            vec![0u32; num_panels * NR],
-        )
-    } else {
-        (Vec::new(), Vec::new())
-    };
+    let TaskOut {
+        mut row_best_d,
+        mut row_best_i,
+        mut col_best_d,
+        mut col_best_i,
+    } = TaskOut::new(NR, num_panels, COLS);
     for pi in 0..num_panels {
         let panel = &p.panels[pi * dim * NR..(pi + 1) * dim * NR];
         let bn = &p.b_norm[pi * NR..(pi + 1) * NR];
@@ -535,16 +545,12 @@ fn task_avx512<const COLS: bool>(p: &Prepared, task: usize) -> TaskOut {
     let dim = p.dim;
     let num_panels = p.b_norm.len() / NR;
     let row0 = task * ROWS_PER_TASK;
-    let mut row_best_d = vec![f32::INFINITY; ROWS_PER_TASK * NR];
-    let mut row_best_i = vec![0u32; ROWS_PER_TASK * NR];
-    let (mut col_best_d, mut col_best_i) = if COLS {
-        (
-            vec![f32::INFINITY; num_panels * NR],
-            vec![0u32; num_panels * NR],
-        )
-    } else {
-        (Vec::new(), Vec::new())
-    };
+    let TaskOut {
+        mut row_best_d,
+        mut row_best_i,
+        mut col_best_d,
+        mut col_best_i,
+    } = TaskOut::new(NR, num_panels, COLS);
     let a_packed = &p.a_packed[row0 * dim..(row0 + ROWS_PER_TASK) * dim];
     let a_norm = &p.a_norm[row0..row0 + ROWS_PER_TASK];
     let lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
@@ -681,16 +687,12 @@ fn task_avx2<const COLS: bool>(p: &Prepared, task: usize) -> TaskOut {
     let dim = p.dim;
     let num_panels = p.b_norm.len() / NR;
     let row0 = task * ROWS_PER_TASK;
-    let mut row_best_d = vec![f32::INFINITY; ROWS_PER_TASK * NR];
-    let mut row_best_i = vec![0u32; ROWS_PER_TASK * NR];
-    let (mut col_best_d, mut col_best_i) = if COLS {
-        (
-            vec![f32::INFINITY; num_panels * NR],
-            vec![0u32; num_panels * NR],
-        )
-    } else {
-        (Vec::new(), Vec::new())
-    };
+    let TaskOut {
+        mut row_best_d,
+        mut row_best_i,
+        mut col_best_d,
+        mut col_best_i,
+    } = TaskOut::new(NR, num_panels, COLS);
     let a_packed = &p.a_packed[row0 * dim..(row0 + ROWS_PER_TASK) * dim];
     let a_norm = &p.a_norm[row0..row0 + ROWS_PER_TASK];
     let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
