@@ -615,17 +615,7 @@ pub fn register_described(
         let pick = |d: &Described, role: u64| -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
             match cfg.sample_points {
                 Some(n) if !d.points.is_empty() => {
-                    let idx = apr_register::sample_uniform(
-                        d.points.len(),
-                        n,
-                        pair_key(cfg.sample_seed, pair, role),
-                    )?;
-                    let pts = idx.iter().map(|&i| d.points[i]).collect();
-                    let mut f = Vec::with_capacity(idx.len() * d.dim);
-                    for &i in &idx {
-                        f.extend_from_slice(&d.features[i * d.dim..(i + 1) * d.dim]);
-                    }
-                    Ok((pts, f))
+                    sample_described(d, n, pair_key(cfg.sample_seed, pair, role))
                 }
                 _ => Ok((d.points.clone(), d.features.clone())),
             }
@@ -695,10 +685,11 @@ pub fn register_described(
 }
 
 /// [`register_described`] over heading candidates of the source ([`HeadingSearch`]): each
-/// candidate is probed with `probe_iterations` hypotheses on `probe_points` sampled voxels per
-/// side and without ICP; the `finalists` candidates with the most probe inliers (the earlier on
-/// ties) are registered with `ransac` and `cfg`, and the one with the most RANSAC inliers wins
-/// (the better-probed on ties). The probes' and the losing finalists' time is added to the
+/// candidate is scored by its probe ([`HeadingProbe`]: mutual feature matches of
+/// `probe_points` sampled source voxels, or the inliers of a `probe_iterations` RANSAC on
+/// `probe_points` sampled voxels per side without ICP); the `finalists` best-scored candidates
+/// (the earlier on ties) are registered with `ransac` and `cfg`, and the one with the most
+/// RANSAC inliers wins (the better-scored on ties). The probes' and the losing finalists' time is added to the
 /// result's matching, RANSAC and total times. One candidate is plain [`register_described`].
 pub fn register_searched(
     sources: &[Arc<Described>],
@@ -786,6 +777,18 @@ pub fn register_searched(
     }
 }
 
+/// `num` voxels of `d` drawn by [`apr_register::sample_uniform`] with `seed`: their points and
+/// their rows of features.
+fn sample_described(d: &Described, num: usize, seed: u64) -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
+    let idx = apr_register::sample_uniform(d.points.len(), num, seed)?;
+    let points = idx.iter().map(|&i| d.points[i]).collect();
+    let mut features = Vec::with_capacity(idx.len() * d.dim);
+    for &i in &idx {
+        features.extend_from_slice(&d.features[i * d.dim..(i + 1) * d.dim]);
+    }
+    Ok((points, features))
+}
+
 /// Mutual nearest neighbours in feature space between `num` sampled voxels of `source`
 /// (seeded as [`register_described`]'s source sample) and every voxel of `target`; 0 when
 /// either side is empty or the features do not fit.
@@ -799,31 +802,17 @@ fn mutual_matches(
     if source.points.is_empty() || target.points.is_empty() {
         return 0;
     }
-    let Ok(idx) = apr_register::sample_uniform(
-        source.points.len(),
-        num.min(source.points.len()),
-        pair_key(cfg.sample_seed, pair, 0),
-    ) else {
+    let seed = pair_key(cfg.sample_seed, pair, 0);
+    let Ok((_, f)) = sample_described(source, num.min(source.points.len()), seed) else {
         return 0;
     };
-    let mut f = Vec::with_capacity(idx.len() * source.dim);
-    for &i in &idx {
-        f.extend_from_slice(&source.features[i * source.dim..(i + 1) * source.dim]);
-    }
     let (Ok(sv), Ok(tv)) = (
         FeatureView::new(&f, source.dim),
         FeatureView::new(&target.features, target.dim),
     ) else {
         return 0;
     };
-    match apr_register::nearest_features_both(sv, tv) {
-        Ok((fwd, back)) => fwd
-            .iter()
-            .enumerate()
-            .filter(|(i, n)| back[n.index as usize].index as usize == *i)
-            .count(),
-        Err(_) => 0,
-    }
+    apr_register::match_features(sv, tv, true).map_or(0, |m| m.len())
 }
 
 /// Describes and registers two loose scans with `method` (`apr register --weights`).
