@@ -2,7 +2,8 @@
 //!
 //! One module per subcommand under `cmd/`; each exposes an `Args` struct (clap derive) and a
 //! `run(args) -> anyhow::Result<()>`. Errors print as one line (`error: <context>: <cause>`)
-//! and exit with status 1; `RUST_LOG` controls the `tracing` output on stderr.
+//! and exit with status 1; a long job stopped by an interrupt (`apr train`: SIGINT, SIGTERM or
+//! SIGHUP; `stop.rs`) exits with status 130 after its checkpoint; `RUST_LOG` controls the `tracing` output on stderr.
 //!
 //! # Evaluation
 //! ```text
@@ -20,6 +21,7 @@
 mod cmd;
 mod font;
 mod plot;
+mod stop;
 
 use clap::{Parser, Subcommand};
 
@@ -87,6 +89,10 @@ fn main() {
         Command::Demo(a) => cmd::demo::run(a),
     };
     if let Err(e) = result {
+        if let Some(s) = e.downcast_ref::<stop::Stopped>() {
+            eprintln!("{s}");
+            std::process::exit(stop::EXIT_STOPPED);
+        }
         // One line: the context chain joined by ": ".
         eprintln!("error: {e:#}");
         std::process::exit(1);

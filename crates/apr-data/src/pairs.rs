@@ -10,9 +10,10 @@
 //! ```
 //!
 //! Reading is strict: the first non-comment line must be the header `sequence,t0,t1`, every row
-//! has exactly three fields, and frame ids are non-negative integers; each error names the file
-//! and line. [`check_pairs`] checks a list against a dataset root and reports which sequences
-//! and frames are missing (the published LoKITTI list needs KITTI 08–10).
+//! has exactly three fields, frame ids are non-negative integers and a pair names two different
+//! frames; each error names the file and line. [`check_pairs`] checks a list against a dataset
+//! root and reports which sequences and frames are missing (the published LoKITTI list needs
+//! KITTI 08–10).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -100,10 +101,18 @@ impl PairList {
                     )
                 })
             };
+            let (t0, t1) = (id(fields[1], "t0")?, id(fields[2], "t1")?);
+            if t0 == t1 {
+                return Err(Error::parse(
+                    path,
+                    line_no,
+                    format!("t0 = t1 = {t0}: a pair needs two different frames"),
+                ));
+            }
             list.pairs.push(Pair {
                 sequence: fields[0].to_string(),
-                t0: id(fields[1], "t0")?,
-                t1: id(fields[2], "t1")?,
+                t0,
+                t1,
             });
             list.lines.push(line_no);
         }
@@ -368,6 +377,11 @@ mod tests {
             ("sequence,t0,t1\n8,-1,2\n", "bad.csv:2:", "`-1`"),
             ("# only a comment\n", "bad.csv:1:", "no header"),
             ("sequence,t0,t1\n,1,2\n", "bad.csv:2:", "empty sequence"),
+            (
+                "sequence,t0,t1\n8,1,2\n8,7,7\n",
+                "bad.csv:3:",
+                "t0 = t1 = 7",
+            ),
         ];
         for (text, at, what) in cases {
             let e = PairList::parse(text, p).unwrap_err().to_string();

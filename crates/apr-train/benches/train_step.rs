@@ -12,8 +12,8 @@ use std::time::Duration;
 use apr_backbone::{FcgfConfig, Preset};
 use apr_data::{Dataset, SequenceOptions};
 use apr_train::{
-    AugmentMode, ExperimentConfig, Model, NamedSource, PairRef, SampleOptions, SampleSource, Sgd,
-    rng, train_step,
+    AugmentMode, ExperimentConfig, Model, NamedSource, Optimiser, PairRef, SampleOptions,
+    SampleSource, rng, train_step,
 };
 use candle_core::Device;
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -81,7 +81,7 @@ fn bench(c: &mut Criterion) {
         s.positives.len()
     );
     let model = Model::new(&config, &Device::Cpu).expect("model");
-    let mut opt = Sgd::new(&config.optimiser);
+    let mut opt = Optimiser::new(&config.optimiser);
     let lr = config.optimiser.learning_rate;
     let mut g = c.benchmark_group("train_step");
     g.sample_size(10);

@@ -3,7 +3,9 @@
 //!
 //! * tensors `model.<name>`: every variable of the [`Model`] (`model.encoder.conv1.kernel`,
 //!   `model.decoder.linear0.weight`, batch-norm running statistics included), in its dtype;
-//! * tensors `momentum.<name>`: the SGD momentum buffers (training checkpoints only);
+//! * tensors `<slot>.<name>`: the optimiser's state per trainable variable (training
+//!   checkpoints only): `momentum.<name>` for SGD, `exp_avg.<name>`, `exp_avg_sq.<name>` and the
+//!   F64 scalar `adam_step.<name>` for Adam/AdamW ([`crate::optim::SLOTS`]);
 //! * metadata (the safetensors header's string map): `apr.format`, `apr.kind` (`training` or
 //!   `weights`), `apr.config` (the resolved experiment config as TOML), `apr.state` (the
 //!   [`TrainingState`] as JSON: stage, epoch, step, counters, best metric). The random streams
@@ -25,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::ExperimentConfig;
 use crate::model::Model;
-use crate::optim::Sgd;
+use crate::optim::{Optimiser, SLOT_ADAM_STEP, SLOTS};
 use crate::{Error, Result};
 
 /// The value of `apr.format`.
@@ -85,7 +87,7 @@ pub struct EpochSums {
 /// What a checkpoint holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
-    /// Model, momentum buffers and state: a run resumes from it.
+    /// Model, optimiser state and training state: a run resumes from it.
     Training,
     /// Model weights only (e.g. the encoder for feature extraction).
     Weights,
@@ -196,7 +198,7 @@ pub struct Checkpoint {
     config_text: String,
     state: Option<TrainingState>,
     model: BTreeMap<String, Tensor>,
-    momentum: BTreeMap<String, Tensor>,
+    optimiser: BTreeMap<String, Tensor>,
 }
 
 fn metadata(
@@ -220,7 +222,7 @@ fn metadata(
 pub fn training_bytes(
     config: &ExperimentConfig,
     model: &Model,
-    optimiser: &Sgd,
+    optimiser: &Optimiser,
     state: &TrainingState,
 ) -> Result<Vec<u8>> {
     let mut tensors: Vec<(String, Tensor)> = model
@@ -228,12 +230,7 @@ pub fn training_bytes(
         .into_iter()
         .map(|(n, v)| (format!("model.{n}"), v.as_tensor().clone()))
         .collect();
-    tensors.extend(
-        optimiser
-            .buffers()
-            .iter()
-            .map(|(n, t)| (format!("momentum.{n}"), t.clone())),
-    );
+    tensors.extend(optimiser.state_tensors()?);
     encode(&tensors, metadata(Kind::Training, config, Some(state))?)
 }
 
@@ -242,7 +239,7 @@ pub fn save_training(
     path: &Path,
     config: &ExperimentConfig,
     model: &Model,
-    optimiser: &Sgd,
+    optimiser: &Optimiser,
     state: &TrainingState,
 ) -> Result<()> {
     let bytes = training_bytes(config, model, optimiser, state)?;
@@ -305,7 +302,7 @@ impl Checkpoint {
             return Err(bad("a training checkpoint without `apr.state`".to_string()));
         }
         let mut model = BTreeMap::new();
-        let mut momentum = BTreeMap::new();
+        let mut optimiser = BTreeMap::new();
         for (name, view) in st.tensors() {
             let dtype = match view.dtype() {
                 Dtype::F32 => DType::F32,
@@ -321,13 +318,19 @@ impl Checkpoint {
             let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
             if let Some(n) = name.strip_prefix("model.") {
                 model.insert(n.to_string(), t);
-            } else if let Some(n) = name.strip_prefix("momentum.") {
-                momentum.insert(n.to_string(), t);
+            } else if name
+                .split_once('.')
+                .is_some_and(|(slot, _)| SLOTS.contains(&slot))
+            {
+                optimiser.insert(name, t);
             } else {
                 return Err(Error::CheckpointTensor {
                     path: path.to_path_buf(),
                     name,
-                    reason: "neither `model.` nor `momentum.`".to_string(),
+                    reason: format!(
+                        "neither `model.` nor an optimiser slot ({})",
+                        SLOTS.map(|s| format!("`{s}.`")).join(", ")
+                    ),
                 });
             }
         }
@@ -338,7 +341,7 @@ impl Checkpoint {
             config_text,
             state,
             model,
-            momentum,
+            optimiser,
         })
     }
 
@@ -419,27 +422,41 @@ impl Checkpoint {
         Ok(())
     }
 
-    /// The momentum buffers, moved to `device` and converted to each parameter's dtype.
-    pub fn momentum(&self, model: &Model) -> Result<BTreeMap<String, Tensor>> {
+    /// The optimiser state by `<slot>.<variable>` ([`Optimiser::set_state`] takes it), each
+    /// tensor checked against its trainable variable, moved to its device and converted to its
+    /// dtype (the step counts stay F64 scalars).
+    pub fn optimiser_state(&self, model: &Model) -> Result<BTreeMap<String, Tensor>> {
         let vars: BTreeMap<String, candle_core::Var> = model.trainable_vars().into_iter().collect();
         let mut out = BTreeMap::new();
-        for (name, t) in &self.momentum {
-            let var = vars.get(name).ok_or_else(|| Error::CheckpointTensor {
+        for (key, t) in &self.optimiser {
+            let bad = |reason: String| Error::CheckpointTensor {
                 path: self.path.clone(),
-                name: format!("momentum.{name}"),
-                reason: "no trainable variable of that name".to_string(),
-            })?;
-            if t.dims() != var.dims() {
-                return Err(Error::CheckpointTensor {
-                    path: self.path.clone(),
-                    name: format!("momentum.{name}"),
-                    reason: format!("shape {:?}, the variable's is {:?}", t.dims(), var.dims()),
-                });
-            }
-            out.insert(
-                name.clone(),
-                t.to_dtype(var.dtype())?.to_device(var.device())?,
-            );
+                name: key.clone(),
+                reason,
+            };
+            let (slot, name) = key.split_once('.').expect("checked when read");
+            let var = vars
+                .get(name)
+                .ok_or_else(|| bad("no trainable variable of that name".to_string()))?;
+            let t = if slot == SLOT_ADAM_STEP {
+                if !t.dims().is_empty() {
+                    return Err(bad(format!(
+                        "shape {:?}, a step count is a scalar",
+                        t.dims()
+                    )));
+                }
+                t.to_dtype(DType::F64)?.to_device(var.device())?
+            } else {
+                if t.dims() != var.dims() {
+                    return Err(bad(format!(
+                        "shape {:?}, the variable's is {:?}",
+                        t.dims(),
+                        var.dims()
+                    )));
+                }
+                t.to_dtype(var.dtype())?.to_device(var.device())?
+            };
+            out.insert(key.clone(), t);
         }
         Ok(out)
     }

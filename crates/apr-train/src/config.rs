@@ -205,10 +205,12 @@ impl Default for DataConfig {
     }
 }
 
-/// SGD with PyTorch's semantics and the exponential learning-rate decay.
+/// The optimiser (PyTorch's SGD, Adam or AdamW semantics) and the learning-rate schedule.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OptimiserConfig {
+    /// Which update rule (default: SGD with momentum, the reference's).
+    pub kind: OptimiserKind,
     /// Initial learning rate of each stage \[1\].
     pub learning_rate: f64,
     /// Momentum `μ` of `b ← μ·b + (1 − dampening)·g` \[1\] (FCGF's `config.momentum`; its
@@ -231,6 +233,28 @@ pub struct OptimiserConfig {
     pub warmup_steps: usize,
     /// The learning rate that [`LrSchedule::Cosine`] ends a stage at \[1\].
     pub min_learning_rate: f64,
+    /// Adam/AdamW: decay `β₁` of the first-moment average \[1\] (PyTorch default 0.9).
+    pub beta1: f64,
+    /// Adam/AdamW: decay `β₂` of the second-moment average \[1\] (PyTorch default 0.999).
+    pub beta2: f64,
+    /// Adam/AdamW: `ε` added to `√v̂` in the denominator \[gradient units\] (PyTorch default 1e-8).
+    pub eps: f64,
+}
+
+/// The update rule of [`OptimiserConfig`] (formulas in `apr_train::optim`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimiserKind {
+    /// `torch.optim.SGD`: momentum, dampening, Nesterov; weight decay added to the gradient
+    /// (FCGF / FCGF_APR).
+    #[default]
+    Sgd,
+    /// `torch.optim.Adam`: bias-corrected moment estimates; weight decay added to the gradient
+    /// (L2). `momentum`, `dampening` and `nesterov` are unused.
+    Adam,
+    /// `torch.optim.AdamW`: Adam with decoupled weight decay, `θ ← θ·(1 − lr·wd)` before the
+    /// update. `momentum`, `dampening` and `nesterov` are unused.
+    AdamW,
 }
 
 /// The learning-rate schedule of a stage (each stage starts it afresh, as it starts a fresh
@@ -250,6 +274,7 @@ impl Default for OptimiserConfig {
     /// (method-spec §3.6, §5.10).
     fn default() -> Self {
         OptimiserConfig {
+            kind: OptimiserKind::Sgd,
             learning_rate: 0.1,
             momentum: 0.8,
             weight_decay: 1e-4,
@@ -259,6 +284,9 @@ impl Default for OptimiserConfig {
             lr_schedule: LrSchedule::Exponential,
             warmup_steps: 0,
             min_learning_rate: 0.0,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
         }
     }
 }
@@ -305,6 +333,9 @@ pub struct ScheduleConfig {
     /// Steps with a non-finite loss or gradient are skipped; after this many the run stops
     /// with an error \[steps\].
     pub max_nonfinite_steps: usize,
+    /// An epoch whose skipped steps (no usable pair in the batch, or a non-finite loss) are more
+    /// than this fraction of its steps stops the run with an error \[1\] (1 = never).
+    pub max_skipped_fraction: f64,
     /// Also write the resumable checkpoint every this many steps \[steps\]; 0 = at the end of
     /// every epoch only (the reference).
     pub checkpoint_every_steps: usize,
@@ -335,6 +366,7 @@ impl Default for ScheduleConfig {
             stage_init: StageInit::Last,
             init_weights: None,
             max_nonfinite_steps: 10,
+            max_skipped_fraction: 0.5,
             checkpoint_every_steps: 0,
         }
     }
@@ -564,11 +596,31 @@ impl ExperimentConfig {
             o.min_learning_rate,
             o.min_learning_rate >= 0.0 && o.min_learning_rate <= o.learning_rate,
             "must be in [0, optimiser.learning_rate]",
-        )
+        )?;
+        check(
+            "beta1",
+            o.beta1,
+            (0.0..1.0).contains(&o.beta1),
+            "must be in [0, 1)",
+        )?;
+        check(
+            "beta2",
+            o.beta2,
+            (0.0..1.0).contains(&o.beta2),
+            "must be in [0, 1)",
+        )?;
+        check("eps", o.eps, o.eps > 0.0, "must be positive")
     }
 
     fn validate_schedule(&self) -> Result<()> {
         let s = &self.schedule;
+        if !(0.0..=1.0).contains(&s.max_skipped_fraction) {
+            return Err(Error::config(
+                "schedule.max_skipped_fraction",
+                s.max_skipped_fraction,
+                "must be in [0, 1]",
+            ));
+        }
         if s.batch_size == 0 {
             return Err(Error::config(
                 "schedule.batch_size",
@@ -721,6 +773,31 @@ mod tests {
                 .to_string()
                 .contains("in_channels")
         );
+        for (key, set) in [
+            (
+                "optimiser.beta1",
+                (|c: &mut OptimiserConfig| c.beta1 = 1.0) as fn(&mut _),
+            ),
+            ("optimiser.beta2", |c| c.beta2 = -0.1),
+            ("optimiser.eps", |c| c.eps = 0.0),
+        ] {
+            let mut c = ExperimentConfig::default();
+            c.optimiser.kind = OptimiserKind::AdamW;
+            set(&mut c.optimiser);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(key), "{key}: {e}");
+        }
+        let c = ExperimentConfig::from_toml_str(
+            "[optimiser]\nkind = \"adamw\"\nlearning_rate = 1e-3",
+            "<adamw>",
+        )
+        .unwrap();
+        assert_eq!(c.optimiser.kind, OptimiserKind::AdamW);
+        c.validate().unwrap();
+        let e = ExperimentConfig::from_toml_str("[optimiser]\nkind = \"lamb\"", "<lamb>")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("lamb"), "{e}");
         let mut c = ExperimentConfig::default();
         c.schedule.stages[1].name = "pretrain".into();
         assert!(

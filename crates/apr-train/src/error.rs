@@ -93,6 +93,30 @@ pub enum Error {
         /// The offending loss value.
         loss: f64,
     },
+    /// Too many steps of an epoch were skipped (no usable pair, or a non-finite loss).
+    #[error(
+        "training stopped: {skipped} of the {total} steps of stage `{stage}` epoch {epoch} were \
+         skipped (limit schedule.max_skipped_fraction = {limit}; over the run {empty} batches had \
+         no usable pair and {nonfinite} steps a non-finite loss or gradient). A batch has no \
+         usable pair when every pair of it has fewer than data.min_positive_pairs positives or \
+         an empty APC: check data.root, the stage's distance range and data.min_positive_pairs"
+    )]
+    SkippedSteps {
+        /// Stage name.
+        stage: String,
+        /// Epoch (1-based, as the epoch records count).
+        epoch: usize,
+        /// Steps of the epoch skipped.
+        skipped: usize,
+        /// Steps of the epoch.
+        total: usize,
+        /// The configured fraction.
+        limit: f64,
+        /// Batches without a usable pair over the run.
+        empty: usize,
+        /// Non-finite steps over the run.
+        nonfinite: usize,
+    },
     /// The sample of a pair could not be prepared.
     #[error("pair ({sequence}, {t0}, {t1}): {reason}")]
     Sample {

@@ -13,8 +13,9 @@
 //!   decoder's `φ·N` points against each key frame's APC by Chamfer distance plus the offset
 //!   L2 (`L = L_ML + λ1·L_CD + λ2·L_L2`, paper Eq. 1–2), then SGD. Validation by
 //!   feature-match recall each epoch, best and last checkpoints.
-//! * [`Sgd`]: PyTorch's SGD (momentum 0.8, weight decay 1e-4 added to the gradient, buffer
-//!   `b = μ·b + g`, dampening 0, no Nesterov) over candle `Var`s; [`learning_rate`] the
+//! * [`Optimiser`]: PyTorch's SGD (the reference's: momentum 0.8, weight decay 1e-4 added to
+//!   the gradient, buffer `b = μ·b + g`, dampening 0, no Nesterov), Adam or AdamW
+//!   ([`OptimiserKind`]) over candle `Var`s; [`learning_rate`] the
 //!   `ExponentialLR(0.99)` per epoch (the reference) or a per-step cosine, either after an
 //!   optional linear warm-up ([`LrSchedule`]; the synthetic presets' CPU recipe).
 //! * [`checkpoint`]: safetensors written atomically (temporary file, `fsync`, rename), with
@@ -86,7 +87,7 @@ pub use augment::{AugmentationConfig, RotationAxis};
 pub use checkpoint::{Checkpoint, EpochSums, TrainingState};
 pub use config::{
     DataConfig, EvaluationConfig, ExperimentConfig, LrSchedule, Method, ModelConfig,
-    OptimiserConfig, PairSelectionConfig, ScheduleConfig, StageConfig, StageInit,
+    OptimiserConfig, OptimiserKind, PairSelectionConfig, ScheduleConfig, StageConfig, StageInit,
 };
 pub use data::{
     AugmentMode, FrameSample, NamedSource, PairRef, Sample, SampleOptions, SampleSource,
@@ -95,7 +96,7 @@ pub use data::{
 pub use error::{Error, Result};
 pub use features::{Encoder, ScanFeatures};
 pub use model::{BatchLoss, Model};
-pub use optim::{Sgd, StepPosition, learning_rate};
+pub use optim::{Optimiser, StepPosition, learning_rate};
 pub use trainer::{
     EpochRecord, NoObserver, Observer, RunOutcome, SkipReason, StageInfo, StepOutcome, StepRecord,
     StepTiming, Trainer, ValidationRecord, train_step,

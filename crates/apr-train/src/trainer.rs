@@ -15,7 +15,7 @@
 //! ```
 //!
 //! **Exact resume.** A checkpoint stores the weights (running statistics included), the
-//! momentum buffers and the [`TrainingState`] counters, and every random stream is derived from
+//! optimiser state and the [`TrainingState`] counters, and every random stream is derived from
 //! the seed and those counters, so a run resumed from any checkpoint, also one written mid-epoch,
 //! takes bit-for-bit the steps of the uninterrupted run on the same machine: every reduction
 //! in the step has a fixed order (apr-sparse's kernels, candle's CPU reductions, the
@@ -46,7 +46,7 @@ use crate::data::{
     pairs_from_list,
 };
 use crate::model::Model;
-use crate::optim::{Sgd, StepPosition, learning_rate};
+use crate::optim::{Optimiser, StepPosition, learning_rate};
 use crate::rng::{Purpose, stream};
 use crate::validate::{ValidationSummary, hit_ratio};
 use crate::{Error, Result};
@@ -97,13 +97,13 @@ pub struct StepOutcome {
     pub timing: StepTiming,
 }
 
-/// One SGD step of `model` on prepared `samples` at learning rate `lr`: forward, loss,
+/// One optimiser step of `model` on prepared `samples` at learning rate `lr`: forward, loss,
 /// backward, update (module docs). A non-finite loss or gradient leaves the weights, the
-/// momentum and the running statistics as they were and is reported in
+/// optimiser state and the running statistics as they were and is reported in
 /// [`StepOutcome::skipped`].
 pub fn train_step<R: Rng + ?Sized>(
     model: &Model,
-    optimiser: &mut Sgd,
+    optimiser: &mut Optimiser,
     samples: &[Sample],
     config: &ExperimentConfig,
     lr: f64,
@@ -273,8 +273,14 @@ pub trait Observer {
     fn on_step(&mut self, _record: &StepRecord) {}
     /// A validation finished.
     fn on_validation(&mut self, _record: &ValidationRecord) {}
-    /// An epoch finished (after its validation and checkpoints).
+    /// An epoch finished (after its validation and best checkpoint, before the resumable
+    /// `last.safetensors` of its end, so that a log flushed by
+    /// [`Observer::before_checkpoint`] holds the record whenever the checkpoint does).
     fn on_epoch(&mut self, _record: &EpochRecord) {}
+    /// A checkpoint is about to be written: everything reported so far belongs to it, so an
+    /// observer that logs should make its log durable now (flush, `fsync`). A run resumed
+    /// from that checkpoint continues right after the last record reported before it.
+    fn before_checkpoint(&mut self) {}
     /// A checkpoint was written.
     fn on_checkpoint(&mut self, _path: &Path) {}
     /// Asked after every step and epoch: `true` writes `last.safetensors` and returns
@@ -311,7 +317,7 @@ struct StagePairs {
 pub struct Trainer {
     config: ExperimentConfig,
     model: Model,
-    optimiser: Sgd,
+    optimiser: Optimiser,
     state: TrainingState,
     train: SampleSource,
     val: SampleSource,
@@ -367,7 +373,7 @@ impl Trainer {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
         Ok(Trainer {
-            optimiser: Sgd::new(&config.optimiser),
+            optimiser: Optimiser::new(&config.optimiser),
             config,
             model,
             state: TrainingState::default(),
@@ -381,7 +387,7 @@ impl Trainer {
         })
     }
 
-    /// Continues the run of a training checkpoint: weights, momentum, counters and streams
+    /// Continues the run of a training checkpoint: weights, optimiser state, counters and streams
     /// as they were. `config` must equal the checkpoint's.
     pub fn resume(
         config: ExperimentConfig,
@@ -406,7 +412,7 @@ impl Trainer {
         let mut t = Trainer::new(config, data, checkpoint_dir)?;
         t.config = ck.config().clone();
         ck.load_model(&t.model, true)?;
-        t.optimiser.set_buffers(ck.momentum(&t.model)?);
+        t.optimiser.set_state(&ck.optimiser_state(&t.model)?)?;
         t.state = state;
         tracing::info!(
             path = %checkpoint.display(),
@@ -552,6 +558,7 @@ impl Trainer {
         let Some(path) = self.checkpoint_path(file) else {
             return Ok(());
         };
+        obs.before_checkpoint();
         checkpoint::save_training(
             &path,
             &self.config,
@@ -703,7 +710,12 @@ impl Trainer {
                     accounted?;
                     let every = self.config.schedule.checkpoint_every_steps as u64;
                     let stop = observer.should_stop();
-                    if stop || (every > 0 && self.state.global_step.is_multiple_of(every)) {
+                    // The epoch's last step is saved by the epoch's end, after its validation:
+                    // a checkpoint between the two would let a resumed run validate twice.
+                    let periodic = every > 0
+                        && self.state.global_step.is_multiple_of(every)
+                        && step + 1 < batches.len();
+                    if stop || periodic {
                         self.save("last.safetensors", observer)?;
                     }
                     if stop {
@@ -754,8 +766,9 @@ impl Trainer {
                     validation,
                     is_best,
                 };
-                self.save("last.safetensors", observer)?;
                 observer.on_epoch(&record);
+                self.check_skipped(&record)?;
+                self.save("last.safetensors", observer)?;
                 if observer.should_stop() && self.state.epoch < st.num_epochs {
                     return Ok(RunOutcome::Stopped);
                 }
@@ -766,6 +779,25 @@ impl Trainer {
             }
         }
         Ok(RunOutcome::Finished)
+    }
+
+    /// Stops the run when more than `schedule.max_skipped_fraction` of an epoch's steps were
+    /// skipped: a run that learns nothing must not end as a success.
+    fn check_skipped(&self, record: &EpochRecord) -> Result<()> {
+        let total = record.num_steps + record.num_skipped;
+        let limit = self.config.schedule.max_skipped_fraction;
+        if total > 0 && record.num_skipped as f64 > limit * total as f64 {
+            return Err(Error::SkippedSteps {
+                stage: record.stage.clone(),
+                epoch: record.epoch,
+                skipped: record.num_skipped,
+                total,
+                limit,
+                empty: self.state.num_empty_batches,
+                nonfinite: self.state.num_nonfinite,
+            });
+        }
+        Ok(())
     }
 
     fn account(&mut self, rec: &StepRecord) -> Result<()> {

@@ -7,7 +7,8 @@ use std::path::Path;
 
 use apr_train::checkpoint::write_atomic_with;
 use apr_train::{
-    Checkpoint, EpochRecord, Method, Observer, RunOutcome, StepRecord, Trainer, ValidationRecord,
+    Checkpoint, EpochRecord, ExperimentConfig, Method, Observer, OptimiserKind, RunOutcome,
+    StepRecord, Trainer, ValidationRecord,
 };
 use candle_core::Tensor;
 
@@ -17,18 +18,30 @@ struct Recorder {
     steps: Vec<StepRecord>,
     validations: Vec<ValidationRecord>,
     epochs: Vec<EpochRecord>,
+    /// Every call in order: `step`, `validation`, `epoch`, `before`, `saved <file>`.
+    events: Vec<String>,
     stop_after: Option<usize>,
 }
 
 impl Observer for Recorder {
     fn on_step(&mut self, r: &StepRecord) {
         self.steps.push(r.clone());
+        self.events.push(format!("step {}", r.global_step));
     }
     fn on_validation(&mut self, r: &ValidationRecord) {
         self.validations.push(r.clone());
+        self.events.push("validation".to_string());
     }
     fn on_epoch(&mut self, r: &EpochRecord) {
         self.epochs.push(r.clone());
+        self.events.push("epoch".to_string());
+    }
+    fn before_checkpoint(&mut self) {
+        self.events.push("before".to_string());
+    }
+    fn on_checkpoint(&mut self, path: &Path) {
+        let name = path.file_name().unwrap().to_string_lossy();
+        self.events.push(format!("saved {name}"));
     }
     fn should_stop(&mut self) -> bool {
         self.stop_after.is_some_and(|n| self.steps.len() >= n)
@@ -111,7 +124,23 @@ fn comparable(steps: &[StepRecord]) -> Vec<StepRecord> {
 fn an_interrupted_and_resumed_run_takes_the_same_steps_bit_for_bit() {
     let mut config = common::tiny_config(Method::Apr, 2);
     config.data.max_pairs_per_epoch = Some(8);
+    check_exact_resume(config);
+}
+
+/// The same with AdamW, whose moment estimates and step counts go through the checkpoint.
+#[test]
+fn an_interrupted_and_resumed_adamw_run_takes_the_same_steps_bit_for_bit() {
+    let mut config = common::tiny_config(Method::Apr, 2);
+    config.data.max_pairs_per_epoch = Some(8);
+    config.optimiser.kind = OptimiserKind::AdamW;
+    config.optimiser.learning_rate = 1e-3;
+    config.optimiser.weight_decay = 1e-2;
+    check_exact_resume(config);
+}
+
+fn check_exact_resume(config: ExperimentConfig) {
     let data = common::data();
+    let kind = config.optimiser.kind;
 
     let mut full = Recorder::default();
     Trainer::new(config.clone(), data.clone(), None)
@@ -155,6 +184,20 @@ fn an_interrupted_and_resumed_run_takes_the_same_steps_bit_for_bit() {
     let resumed = w(&ckdir.join("last.safetensors"));
     let mut ref_run = Trainer::new(config, data, None).unwrap();
     ref_run.run(&mut Recorder::default()).unwrap();
+    // The checkpoint holds the optimiser's state under its kind's slots.
+    let slots: &[&str] = match kind {
+        OptimiserKind::Sgd => &["momentum"],
+        _ => &["exp_avg", "exp_avg_sq", "adam_step"],
+    };
+    let state = resumed.optimiser_state(ref_run.model()).unwrap();
+    assert!(!state.is_empty());
+    assert!(
+        state
+            .keys()
+            .all(|k| slots.contains(&k.split_once('.').unwrap().0)),
+        "{:?}",
+        state.keys().take(4).collect::<Vec<_>>()
+    );
     for (name, var) in ref_run.model().named_vars() {
         let a: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
         let b: Vec<f32> = resumed.model_tensors()[&name]
@@ -195,7 +238,7 @@ fn a_crash_while_saving_leaves_the_previous_checkpoint_loadable() {
         apr_train::checkpoint::training_bytes(
             t2.config(),
             t2.model(),
-            &apr_train::Sgd::new(&t2.config().optimiser),
+            &apr_train::Optimiser::new(&t2.config().optimiser),
             t2.state(),
         )
         .unwrap()
@@ -277,6 +320,96 @@ fn non_finite_steps_are_skipped_counted_and_stop_the_run() {
         .map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())
         .collect();
     assert_eq!(stats_before, stats_after);
+}
+
+/// Every record is reported before the checkpoint that covers it, so a log flushed in
+/// `before_checkpoint` holds exactly what a resumed run must not repeat: the epoch record comes
+/// before the epoch's `last.safetensors`, and no periodic checkpoint falls between an epoch's
+/// last step and its validation.
+#[test]
+fn records_come_before_the_checkpoint_that_covers_them() {
+    let mut config = common::tiny_config(Method::Fcgf, 2);
+    config.data.max_pairs_per_epoch = Some(8);
+    config.schedule.checkpoint_every_steps = 2; // 4 steps per epoch: steps 2 and 4 are multiples
+    let dir = tempfile::tempdir().unwrap();
+    let mut rec = Recorder::default();
+    Trainer::new(config, common::data(), Some(dir.path().to_path_buf()))
+        .unwrap()
+        .run(&mut rec)
+        .unwrap();
+    let e = &rec.events;
+    for (i, ev) in e.iter().enumerate() {
+        if ev.starts_with("saved") && !ev.ends_with("encoder.safetensors") {
+            assert_eq!(e[i - 1], "before", "{:?}", &e[..=i]);
+        }
+    }
+    let saves_after = |step: &str| {
+        let i = e.iter().position(|x| x == step).unwrap();
+        e[i + 1..]
+            .iter()
+            .take_while(|x| !x.starts_with("step"))
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    // Step 2 (mid-epoch): the periodic checkpoint.
+    assert_eq!(saves_after("step 2"), ["before", "saved last.safetensors"]);
+    // Step 4 ends epoch 1: no periodic save; validation, best, the epoch record, then last.
+    let end = saves_after("step 4");
+    assert_eq!(end[0], "validation", "{end:?}");
+    let epoch = end.iter().position(|x| x == "epoch").unwrap();
+    let last = end
+        .iter()
+        .position(|x| x == "saved last.safetensors")
+        .unwrap();
+    assert!(epoch < last, "{end:?}");
+    assert_eq!(
+        end.iter()
+            .filter(|x| *x == "saved last.safetensors")
+            .count(),
+        1
+    );
+}
+
+/// A run whose batches never hold a usable pair stops with an error naming the setting after
+/// its first epoch, instead of finishing with untrained weights.
+#[test]
+fn a_run_that_only_skips_fails_and_says_why() {
+    let mut config = common::tiny_config(Method::Fcgf, 3);
+    config.data.max_pairs_per_epoch = Some(4);
+    config.evaluation.validate_before_training = false;
+    config.data.min_positive_pairs = 1_000_000;
+    let dir = tempfile::tempdir().unwrap();
+    let mut rec = Recorder::default();
+    let e = Trainer::new(
+        config.clone(),
+        common::data(),
+        Some(dir.path().to_path_buf()),
+    )
+    .unwrap()
+    .run(&mut rec)
+    .unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(
+            e,
+            apr_train::Error::SkippedSteps {
+                skipped: 2,
+                total: 2,
+                empty: 2,
+                ..
+            }
+        ),
+        "{msg}"
+    );
+    assert!(msg.contains("min_positive_pairs"), "{msg}");
+    assert_eq!(rec.epochs.len(), 1);
+    assert!(!dir.path().join("encoder.safetensors").exists());
+    // With the bound at 1 the same run finishes (the old behaviour, on request).
+    config.schedule.max_skipped_fraction = 1.0;
+    Trainer::new(config, common::data(), None)
+        .unwrap()
+        .run(&mut Recorder::default())
+        .unwrap();
 }
 
 /// The learning test: a regression that stops the encoder from learning fails here. A tiny

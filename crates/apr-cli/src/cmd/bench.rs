@@ -151,7 +151,8 @@ fn read_pose(path: &std::path::Path) -> anyhow::Result<apr_cloud::Pose> {
 
 fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
     use apr_train::{
-        AugmentMode, ExperimentConfig, Model, PairRef, SampleOptions, Sgd, prepare_sample, rng,
+        AugmentMode, ExperimentConfig, Model, Optimiser, PairRef, SampleOptions, prepare_sample,
+        rng,
     };
     anyhow::ensure!(a.repeats > 0, "--repeats must be at least 1");
     let config = match &a.config {
@@ -216,7 +217,7 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         Ok((s, t.elapsed()))
     };
     let model = Model::new(&config, &Device::Cpu)?;
-    let mut opt = Sgd::new(&config.optimiser);
+    let mut opt = Optimiser::new(&config.optimiser);
     // The peak rate of the first stage (after any warm-up).
     let lr = config.optimiser.learning_rate;
     let mut parts: [Vec<f64>; 5] = Default::default();

@@ -844,7 +844,41 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         written.bev.len(),
         out.join("bev").display()
     );
-    Ok(())
+    nothing_evaluated(&report, &written.results_csv)
+}
+
+/// An error when no pair of the list could be loaded (a wrong `--dataset`, frames out of
+/// range, missing sequences): the tables of such a run are all failures and mean nothing. The
+/// reasons are summarised, most frequent first; every pair's is in `results.csv`.
+fn nothing_evaluated(report: &EvalReport, results_csv: &Path) -> anyhow::Result<()> {
+    if report.records.is_empty()
+        || report
+            .records
+            .iter()
+            .any(|r| r.status != PairStatus::LoadFailed)
+    {
+        return Ok(());
+    }
+    let mut reasons: std::collections::BTreeMap<&str, usize> = Default::default();
+    for r in &report.records {
+        *reasons
+            .entry(r.message.as_deref().unwrap_or("no reason recorded"))
+            .or_default() += 1;
+    }
+    let mut reasons: Vec<(&str, usize)> = reasons.into_iter().collect();
+    reasons.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(b.0)));
+    let shown: Vec<String> = reasons
+        .iter()
+        .take(3)
+        .map(|(m, n)| format!("{n}× {m}"))
+        .collect();
+    bail!(
+        "no pair could be loaded ({} records; {}{}); every reason is in {}",
+        report.records.len(),
+        shown.join("; "),
+        if reasons.len() > 3 { "; …" } else { "" },
+        results_csv.display()
+    )
 }
 
 #[cfg(test)]

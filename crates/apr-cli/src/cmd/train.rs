@@ -14,8 +14,16 @@
 //!   `<stage>-last.safetensors`, `encoder.safetensors` (final encoder, for `apr features`).
 //!
 //! Relative paths in the config (`data.root`, pair lists, caches) are resolved against the
-//! working directory. With `--resume`, `metrics.jsonl` is cut back to the checkpoint's step
-//! before training continues, so the file reads as one uninterrupted run.
+//! working directory.
+//!
+//! **Stopping and resuming.** The first SIGINT (Ctrl-C), SIGTERM or SIGHUP lets the step in
+//! progress finish, writes `last.safetensors`, prints the resume command and exits with status
+//! 130; a second one quits at once (the run then resumes from its last periodic checkpoint).
+//! Every record of `metrics.jsonl` is flushed and synced to disk before each checkpoint is
+//! written, and `--resume` cuts the file back to the checkpoint's step, so after any stop or
+//! kill the file reads as one uninterrupted run. Temporary files of a save that a kill
+//! interrupted are removed when a run starts or resumes, and a new run that fails before its
+//! first step (bad `data.root`, no pairs) leaves no run folder behind.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufWriter, Write};
@@ -108,11 +116,37 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     config.validate()?;
+    let fresh_dir = resume_from.is_none() && !run_dir.exists();
+    let result = train(&config, &run_dir, resume_from.as_deref());
+    if let Err(e) = &result
+        && fresh_dir
+        && e.downcast_ref::<crate::stop::Stopped>().is_none()
+        && !run_dir
+            .join("checkpoints")
+            .join("last.safetensors")
+            .exists()
+    {
+        // Nothing was trained: leave nothing behind.
+        if let Err(rm) = std::fs::remove_dir_all(&run_dir) {
+            eprintln!("warning: could not remove {}: {rm}", run_dir.display());
+        }
+    }
+    result
+}
+
+fn train(
+    config: &ExperimentConfig,
+    run_dir: &Path,
+    resume_from: Option<&Path>,
+) -> anyhow::Result<()> {
+    crate::stop::install("after this step")?;
     let checkpoints = run_dir.join("checkpoints");
+    let data = open_data(config)?;
     std::fs::create_dir_all(&checkpoints)
         .with_context(|| format!("creating {}", checkpoints.display()))?;
+    remove_stale_temporaries(&checkpoints);
     let metrics = run_dir.join("metrics.jsonl");
-    if let Some(ck) = &resume_from {
+    if let Some(ck) = resume_from {
         let state = Checkpoint::read(ck)?
             .state()
             .cloned()
@@ -131,8 +165,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .with_context(|| format!("removing the stale {}", metrics.display()))?;
         }
     }
-    let data = open_data(&config)?;
-    let mut trainer = match &resume_from {
+    let mut trainer = match resume_from {
         None => Trainer::new(config.clone(), data, Some(checkpoints.clone()))?,
         Some(ck) => Trainer::resume(config.clone(), data, Some(checkpoints.clone()), ck)?,
     };
@@ -177,12 +210,48 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 checkpoints.display()
             );
         }
-        RunOutcome::Stopped => eprintln!(
-            "stopped; continue with `apr train --resume {}`",
-            run_dir.display()
-        ),
+        RunOutcome::Stopped => {
+            let s = trainer.state();
+            let line = format!(
+                "stopped after step {} (stage {}, epoch {}, step {} of the epoch), checkpoint in \
+                 {}; continue with `apr train --resume {}`",
+                s.global_step,
+                s.stage,
+                s.epoch + 1,
+                s.step_in_epoch,
+                checkpoints.join("last.safetensors").display(),
+                run_dir.display()
+            );
+            if crate::stop::requested() {
+                return Err(crate::stop::Stopped(line).into());
+            }
+            eprintln!("{line}");
+        }
     }
     Ok(())
+}
+
+/// Removes the `.<file>.tmp<pid>` files that a save interrupted by a kill leaves in the
+/// checkpoint folder (`apr_train::checkpoint::write_atomic_with`), so they do not pile up.
+fn remove_stale_temporaries(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let stale = name.starts_with('.')
+            && name
+                .rsplit_once(".tmp")
+                .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()));
+        if stale {
+            match std::fs::remove_file(e.path()) {
+                Ok(()) => {
+                    tracing::info!(file = %e.path().display(), "removed a stale temporary file")
+                }
+                Err(err) => eprintln!("warning: could not remove {}: {err}", e.path().display()),
+            }
+        }
+    }
 }
 
 fn git_revision() -> String {
@@ -393,8 +462,24 @@ impl Observer for CliObserver {
         }
     }
 
+    fn before_checkpoint(&mut self) {
+        if self.error.is_some() {
+            return;
+        }
+        let synced = self
+            .metrics
+            .flush()
+            .and_then(|()| self.metrics.get_ref().sync_data());
+        if let Err(e) = synced {
+            self.error = Some(
+                anyhow::Error::from(e).context(format!("writing {}", self.metrics_path.display())),
+            );
+        }
+    }
+
     fn should_stop(&mut self) -> bool {
-        // A metrics write error stops the run at once (the checkpoint is written first).
-        self.error.is_some()
+        // A metrics write error stops the run at once (the checkpoint is written first), as
+        // does an interrupt.
+        self.error.is_some() || crate::stop::requested()
     }
 }

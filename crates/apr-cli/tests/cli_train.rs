@@ -1,0 +1,304 @@
+//! End-to-end tests of `apr train` as a user drives it (stopped by SIGINT, killed by SIGKILL,
+//! resumed, failing before its first step) and of `apr eval` on pairs that cannot be loaded.
+//! Every run trains a tiny FCGF on two small simulated sequences (16 beams, written by `apr
+//! synth` into a temporary folder), so the file needs no dataset.
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn apr() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_apr"))
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// Two simulated sequences (80 frames, 16 beams, 25 m), written once per test binary.
+fn dataset() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let sim = dir.path().join("sim.toml");
+        std::fs::write(
+            &sim,
+            "[sensor]\nnum_columns = 400\nmax_range = 25.0\n[[sensor.beam_blocks]]\n\
+             num_beams = 16\nupper_deg = 2.0\nlower_deg = -24.8\n[world]\nnum_blocks = [2, 2]\n",
+        )
+        .unwrap();
+        let out = apr()
+            .args(["synth", "--sequences", "2", "--frames", "80", "--seed", "3"])
+            .arg("--out")
+            .arg(dir.path().join("data"))
+            .arg("--config")
+            .arg(&sim)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        dir
+    })
+    .path()
+}
+
+/// A tiny FCGF run named `name` over [`dataset`]: 2 epochs of 4 steps, a checkpoint after every
+/// step, validation on 2 pairs.
+fn config(dir: &Path, name: &str, root: &Path) -> PathBuf {
+    let text = format!(
+        r#"name = "{name}"
+seed = 5
+[data]
+root = "{root}"
+train_sequences = ["00"]
+val_sequences = ["01"]
+max_range = 20.0
+min_positive_pairs = 50
+max_pairs_per_epoch = 8
+[data.aggregate]
+num_per_side = 1
+spacing = 3.0
+[data.pairs]
+start = {{ position = 0 }}
+step = {{ fixed = 5 }}
+[data.augmentation]
+rotation_range_deg = 10.0
+rotation_axis = "vertical"
+[model]
+method = "fcgf"
+[model.encoder]
+channels = [8, 16, 16, 32]
+tr_channels = [16, 16, 16, 16]
+conv1_kernel_size = 3
+out_channels = 16
+[loss.contrastive]
+num_pos_per_batch = 256
+num_hn_samples_per_batch = 128
+[schedule]
+batch_size = 2
+checkpoint_every_steps = 1
+[[schedule.stages]]
+name = "s"
+min_distance = 2.0
+max_distance = 6.0
+num_epochs = 2
+[evaluation]
+hit_threshold = 1.0
+max_pairs = 2
+"#,
+        root = root.display()
+    );
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn train(cfg: &Path, runs: &Path) -> Command {
+    let mut c = apr();
+    c.arg("train")
+        .arg("--config")
+        .arg(cfg)
+        .arg("--runs-dir")
+        .arg(runs);
+    c
+}
+
+fn resume(name: &str, runs: &Path) -> Output {
+    apr()
+        .args(["train", "--resume", name, "--runs-dir"])
+        .arg(runs)
+        .output()
+        .unwrap()
+}
+
+/// The records of `metrics.jsonl` without the wall times (which differ between runs).
+fn curve(path: &Path) -> Vec<serde_json::Value> {
+    let file = std::fs::File::open(path).unwrap();
+    std::io::BufReader::new(file)
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(&l.unwrap()).unwrap();
+            let o = v.as_object_mut().unwrap();
+            o.remove("timing");
+            o.remove("elapsed");
+            v
+        })
+        .collect()
+}
+
+/// Waits until `metrics.jsonl` holds at least `n` step records, then returns.
+fn wait_for_steps(child: &mut Child, metrics: &Path, n: usize) {
+    let start = Instant::now();
+    loop {
+        let steps = std::fs::read_to_string(metrics)
+            .map(|t| t.lines().filter(|l| l.contains(r#""type":"step""#)).count())
+            .unwrap_or(0);
+        if steps >= n {
+            return;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before {n} steps"
+        );
+        assert!(start.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill")
+        .arg(format!("-{sig}"))
+        .arg(child.id().to_string())
+        .status()
+        .unwrap();
+    assert!(ok.success());
+}
+
+#[test]
+fn interrupted_and_killed_runs_resume_to_the_uninterrupted_curve() {
+    let data = dataset().join("data");
+    let dir = tempfile::tempdir().unwrap();
+    let runs = dir.path().join("runs");
+
+    let out = train(&config(dir.path(), "whole", &data), &runs)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let whole = curve(&runs.join("whole/metrics.jsonl"));
+    assert_eq!(
+        whole.iter().filter(|v| v["type"] == "step").count(),
+        8,
+        "{whole:?}"
+    );
+    let same = |name: &str| {
+        let c = curve(&runs.join(name).join("metrics.jsonl"));
+        assert_eq!(c.len(), whole.len(), "{name}: {c:?}");
+        for (a, b) in c.iter().zip(&whole) {
+            assert_eq!(a, b, "{name}");
+        }
+    };
+
+    // SIGINT: the step finishes, a checkpoint is written, the resume command printed, exit 130.
+    let mut child = train(&config(dir.path(), "int", &data), &runs)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_steps(&mut child, &runs.join("int/metrics.jsonl"), 3);
+    signal(&child, "INT");
+    let out = child.wait_with_output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains("apr train --resume"), "{err}");
+    assert!(runs.join("int/checkpoints/last.safetensors").is_file());
+    let partial = curve(&runs.join("int/metrics.jsonl"));
+    assert!(partial.len() < whole.len(), "{err}");
+    let out = resume("int", &runs);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    same("int");
+
+    // SIGKILL at some step: no chance to clean up; the resumed curve is still the whole one,
+    // and the temporary file of an interrupted save is removed on resume.
+    let mut child = train(&config(dir.path(), "kill", &data), &runs)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for_steps(&mut child, &runs.join("kill/metrics.jsonl"), 5);
+    signal(&child, "KILL");
+    child.wait().unwrap();
+    let stale = runs.join("kill/checkpoints/.last.safetensors.tmp99999999");
+    std::fs::write(&stale, b"half a checkpoint").unwrap();
+    // Resuming with another config is refused, naming both files, and changes nothing.
+    let other = config(dir.path(), "kill-other", &data);
+    let out = apr()
+        .args(["train", "--resume", "kill", "--runs-dir"])
+        .arg(&runs)
+        .arg("--config")
+        .arg(&other)
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("kill-other.toml") && err.contains("differs"),
+        "{err}"
+    );
+    assert!(stale.exists());
+    let out = resume("kill", &runs);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(!stale.exists());
+    same("kill");
+}
+
+#[test]
+fn a_new_run_that_fails_before_its_first_step_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = dir.path().join("runs");
+    let missing = dir.path().join("no-such-dataset");
+    let out = train(&config(dir.path(), "bad-root", &missing), &runs)
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("data.root") && err.contains("no-such-dataset"),
+        "{err}"
+    );
+    assert!(!runs.join("bad-root").exists(), "{err}");
+
+    // A range no 80-frame drive spans fails inside the trainer, before any step: also nothing left.
+    let cfg = config(dir.path(), "no-pairs", &dataset().join("data"));
+    let t = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("max_distance = 6.0", "max_distance = 600.0")
+        .replace("min_distance = 2.0", "min_distance = 500.0");
+    std::fs::write(&cfg, t).unwrap();
+    let out = train(&cfg, &runs).output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(!runs.join("no-pairs").exists(), "{err}");
+}
+
+/// `apr eval` on a list none of whose pairs can be loaded fails (exit 1) and says why, after
+/// writing the per-pair reasons; a pair of one frame with itself is refused when the list is read.
+#[test]
+fn eval_fails_when_no_pair_can_be_loaded() {
+    let data = dataset().join("data");
+    let dir = tempfile::tempdir().unwrap();
+    let list = dir.path().join("far.csv");
+    std::fs::write(&list, "sequence,t0,t1\n00,500,510\n00,600,620\n").unwrap();
+    let out = apr()
+        .arg("eval")
+        .arg("--pairs")
+        .arg(&list)
+        .arg("--dataset")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("eval"))
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("no pair could be loaded"), "{err}");
+    assert!(err.contains("results.csv"), "{err}");
+    let csv = std::fs::read_to_string(dir.path().join("eval/results.csv")).unwrap();
+    assert_eq!(csv.matches("load_failed").count(), 2, "{csv}");
+
+    std::fs::write(&list, "sequence,t0,t1\n00,5,12\n00,7,7\n").unwrap();
+    let out = apr()
+        .arg("eval")
+        .arg("--pairs")
+        .arg(&list)
+        .arg("--dataset")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("eval2"))
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("far.csv:3") && err.contains("t0 = t1 = 7"),
+        "{err}"
+    );
+}
