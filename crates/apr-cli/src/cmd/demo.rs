@@ -284,6 +284,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ));
     }
     let list = PairList::new(comments, pairs);
+    // A report of an earlier demo must not sit beside this one's pairs if this one stops.
+    super::eval::remove_outputs(&args.out)?;
     let pairs_csv = args.out.join("pairs.csv");
     list.write(&pairs_csv)
         .with_context(|| format!("writing {}", pairs_csv.display()))?;
@@ -302,6 +304,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.bin_criterion = NamedCriterion::Normal;
     let t = Instant::now();
     let mut source = DatasetSource::new(&dataset);
+    crate::stop::install("after this pair")?;
     let mut progress = Progress::new("evaluate");
     let report = apr_train::eval::evaluate(&methods, &list.pairs, &mut source, &cfg, &mut progress);
     progress.finish();
@@ -361,6 +364,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         data.display(),
         pairs_csv.display()
     );
+    if report.is_partial() {
+        return Err(crate::stop::Stopped(format!(
+            "stopped after {} of the {} pairs (the tables above and report.md, marked partial, \
+             cover those); run `apr demo` again for the whole evaluation",
+            report.num_pairs_done(),
+            report.num_pairs_listed
+        ))
+        .into());
+    }
     Ok(())
 }
 

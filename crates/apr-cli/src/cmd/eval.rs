@@ -31,8 +31,18 @@
 //! `report.json` (everything, for scripts), `rr_vs_distance.png` (RR per distance bin, one
 //! line per method) and `bev/<method>-{best,worst}.png` (the source under the estimate in
 //! orange over the target in blue).
+//!
+//! **Stopping and resuming.** Each pair's records are appended to `records.jsonl` (after a
+//! first line holding the evaluation's settings) and synced as soon as the pair is done. The
+//! first Ctrl-C (SIGINT, SIGTERM, SIGHUP) lets the pair in progress finish, writes every output
+//! for the pairs done with `report.md` marked **Partial**, prints the command that continues and
+//! exits with status 130; a second one quits at once. `--resume` (same options, same `--out`)
+//! skips the pairs in `records.jsonl` and ends with the report of an uninterrupted run (every
+//! random stream is derived from the pair itself); it refuses a folder whose settings differ.
+//! Without `--resume` the outputs of an earlier evaluation in `--out` are removed first, so
+//! nothing stale sits beside the new ones.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -106,6 +116,10 @@ pub struct Args {
     /// Output folder.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Continue the evaluation that `--out` holds (stopped or killed): the pairs of its
+    /// `records.jsonl` are not evaluated again. The other options must be the same.
+    #[arg(long)]
+    pub resume: bool,
     /// Folder of run directories (for `--run NAME`).
     #[arg(long, default_value = "runs")]
     pub runs_dir: PathBuf,
@@ -301,6 +315,10 @@ impl EvalObserver for Progress {
         self.methods = methods.len().max(1);
         self.bar.set_length((num_pairs * methods.len()) as u64);
         self.bar.reset_eta();
+    }
+
+    fn should_stop(&mut self) -> bool {
+        crate::stop::requested()
     }
 
     fn on_record(&mut self, r: &PairRecord) {
@@ -758,6 +776,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             _ => PathBuf::from("runs/eval"),
         });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let settings = serde_json::json!({
+        "dataset": dataset.root(),
+        "pairs": list.pairs.iter().map(|p| format!("{},{},{}", p.sequence, p.t0, p.t1)).collect::<Vec<_>>(),
+        "methods": methods.iter().map(|m| m.name.clone()).collect::<Vec<_>>(),
+        "weights": learned.iter().map(|(n, p)| format!("{n}={}", p.display())).collect::<Vec<_>>(),
+        "turn_seed": args.turn_seed,
+        "icp": args.icp,
+        "seed": args.seed,
+        "sample_points": args.sample_points,
+        "ransac_iterations": args.ransac_iterations,
+        "heading": args.heading_search.map(|n| (n, args.heading_probe_iterations, args.heading_probe_points, args.heading_finalists, format!("{:?}", args.heading_probe))),
+    });
+    let log_path = out.join(RECORDS_LOG);
+    let done = if args.resume {
+        read_log(&log_path, &settings)?
+    } else {
+        remove_outputs(&out)?;
+        BTreeMap::new()
+    };
+    let mut log = RecordLog::open(&log_path, &settings, &done)?;
     list.write(&out.join("pairs.csv"))
         .with_context(|| format!("writing {}", out.join("pairs.csv").display()))?;
 
@@ -805,10 +843,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         None => &mut plain,
     };
+    if !done.is_empty() {
+        eprintln!(
+            "resuming: {} of the {} pairs are in {}",
+            done.len(),
+            list.pairs.len(),
+            log_path.display()
+        );
+    }
+    crate::stop::install("after this pair")?;
     let mut progress = Progress::new("eval");
-    let report = apr_train::eval::evaluate(&methods, &list.pairs, source, &cfg, &mut progress);
+    let report = {
+        let mut observer = Logged {
+            progress: &mut progress,
+            log: &mut log,
+            reused: done.len(),
+        };
+        apr_train::eval::evaluate_from(&methods, &list.pairs, source, &cfg, &mut observer, &done)
+    };
     progress.finish();
     let report = report?;
+    if let Some(e) = log.error.take() {
+        return Err(e);
+    }
     let command: Vec<String> = std::env::args().collect();
     let preamble = vec![
         format!("Command: `{}`", command.join(" ")),
@@ -844,7 +901,184 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         written.bev.len(),
         out.join("bev").display()
     );
+    if report.is_partial() {
+        let mut again: Vec<String> = std::env::args().collect();
+        if !again.iter().any(|a| a == "--resume") {
+            again.push("--resume".to_string());
+        }
+        return Err(crate::stop::Stopped(format!(
+            "stopped after {} of the {} pairs (the tables above cover those); continue with `{}`",
+            report.num_pairs_done(),
+            report.num_pairs_listed,
+            again.join(" ")
+        ))
+        .into());
+    }
     nothing_evaluated(&report, &written.results_csv)
+}
+
+/// The file of `apr eval`'s incremental records, in its output folder.
+pub const RECORDS_LOG: &str = "records.jsonl";
+
+/// One line of [`RECORDS_LOG`] after the settings line.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct LoggedPair {
+    pair_index: usize,
+    records: Vec<PairRecord>,
+}
+
+/// Reads the records of an earlier evaluation with the same `settings` (its first line); a
+/// torn last line (a kill while writing) is dropped.
+fn read_log(
+    path: &Path,
+    settings: &serde_json::Value,
+) -> anyhow::Result<BTreeMap<usize, Vec<PairRecord>>> {
+    let text = std::fs::read_to_string(path).with_context(|| {
+        format!(
+            "--resume: reading {} (is --out the folder of the evaluation to continue?)",
+            path.display()
+        )
+    })?;
+    let mut lines = text.lines();
+    let first: serde_json::Value = lines
+        .next()
+        .and_then(|l| serde_json::from_str(l).ok())
+        .with_context(|| format!("{}: no settings line", path.display()))?;
+    let saved = first.get("settings").unwrap_or(&serde_json::Value::Null);
+    if saved != settings {
+        let key = settings
+            .as_object()
+            .and_then(|o| {
+                o.keys()
+                    .find(|k| saved.get(k.as_str()) != o.get(k.as_str()))
+            })
+            .map_or("?".to_string(), Clone::clone);
+        bail!(
+            "--resume: {} was written by an evaluation with other settings (`{key}` differs); \
+             give the same options, or drop --resume to start over",
+            path.display()
+        );
+    }
+    let all: Vec<&str> = lines.collect();
+    let mut done = BTreeMap::new();
+    for (k, line) in all.iter().enumerate() {
+        match serde_json::from_str::<LoggedPair>(line) {
+            Ok(p) => {
+                done.insert(p.pair_index, p.records);
+            }
+            Err(_) if k + 1 == all.len() => {
+                eprintln!("{}: dropping a torn last line", path.display());
+            }
+            Err(e) => bail!("{}:{}: {e}", path.display(), k + 2),
+        }
+    }
+    Ok(done)
+}
+
+/// Removes what an earlier evaluation wrote into `dir`, so that a new one leaves nothing
+/// stale beside its own outputs.
+pub fn remove_outputs(dir: &Path) -> anyhow::Result<()> {
+    for name in [
+        RECORDS_LOG,
+        "results.csv",
+        "report.md",
+        "report.json",
+        "rr_vs_distance.png",
+        "pairs.csv",
+    ] {
+        let p = dir.join(name);
+        if p.exists() {
+            std::fs::remove_file(&p)
+                .with_context(|| format!("removing the old {}", p.display()))?;
+        }
+    }
+    let bev = dir.join("bev");
+    if bev.is_dir() {
+        std::fs::remove_dir_all(&bev)
+            .with_context(|| format!("removing the old {}", bev.display()))?;
+    }
+    Ok(())
+}
+
+/// The append-only record log of a running evaluation.
+struct RecordLog {
+    file: std::fs::File,
+    path: PathBuf,
+    error: Option<anyhow::Error>,
+}
+
+impl RecordLog {
+    /// Rewrites `path` with the settings line and the `done` records (a clean file to append
+    /// to), then opens it for appending.
+    fn open(
+        path: &Path,
+        settings: &serde_json::Value,
+        done: &BTreeMap<usize, Vec<PairRecord>>,
+    ) -> anyhow::Result<RecordLog> {
+        let mut text = serde_json::to_string(&serde_json::json!({ "settings": settings }))?;
+        text.push('\n');
+        for (i, records) in done {
+            text.push_str(&serde_json::to_string(&LoggedPair {
+                pair_index: *i,
+                records: records.clone(),
+            })?);
+            text.push('\n');
+        }
+        apr_cloud::io::write_atomic(path, text.as_bytes())?;
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        Ok(RecordLog {
+            file,
+            path: path.to_path_buf(),
+            error: None,
+        })
+    }
+
+    fn append(&mut self, index: usize, records: &[PairRecord]) {
+        if self.error.is_some() {
+            return;
+        }
+        let result = (|| -> anyhow::Result<()> {
+            use std::io::Write;
+            let mut line = serde_json::to_string(&LoggedPair {
+                pair_index: index,
+                records: records.to_vec(),
+            })?;
+            line.push('\n');
+            self.file.write_all(line.as_bytes())?;
+            self.file.sync_data()?;
+            Ok(())
+        })();
+        if let Err(e) = result {
+            self.error = Some(e.context(format!("writing {}", self.path.display())));
+        }
+    }
+}
+
+/// [`Progress`] plus the record log; stops at an interrupt or a log write error.
+struct Logged<'a> {
+    progress: &'a mut Progress,
+    log: &'a mut RecordLog,
+    /// Pairs done by an earlier run (counted on the bar from the start).
+    reused: usize,
+}
+
+impl EvalObserver for Logged<'_> {
+    fn on_start(&mut self, num_pairs: usize, methods: &[String]) {
+        self.progress.on_start(num_pairs, methods);
+        self.progress.bar.inc((self.reused * methods.len()) as u64);
+    }
+    fn on_record(&mut self, record: &PairRecord) {
+        self.progress.on_record(record);
+    }
+    fn on_pair_done(&mut self, index: usize, records: &[PairRecord]) {
+        self.log.append(index, records);
+    }
+    fn should_stop(&mut self) -> bool {
+        self.log.error.is_some() || crate::stop::requested()
+    }
 }
 
 /// An error when no pair of the list could be loaded (a wrong `--dataset`, frames out of

@@ -43,7 +43,7 @@ pub mod report;
 pub mod stats;
 pub mod turn;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -848,8 +848,17 @@ pub trait PairSource {
 pub trait EvalObserver {
     /// Before the first pair: the number of pairs and the methods, in evaluation order.
     fn on_start(&mut self, _num_pairs: usize, _methods: &[String]) {}
-    /// After each method finished a pair (`num_pairs × methods` calls in all).
+    /// After each method finished a pair (`num_pairs × methods` calls in all, less the records
+    /// of pairs done in an earlier run and passed to [`evaluate_from`]).
     fn on_record(&mut self, _record: &PairRecord) {}
+    /// Asked after every pair: `true` ends the evaluation there, and the report covers the
+    /// pairs done so far ([`EvalReport::num_pairs_listed`] says how many were asked for).
+    fn should_stop(&mut self) -> bool {
+        false
+    }
+    /// After every method finished the pair at `index` of the list (not for the pairs passed
+    /// to [`evaluate_from`] as done): its records, in method order (to log them as they come).
+    fn on_pair_done(&mut self, _index: usize, _records: &[PairRecord]) {}
 }
 
 impl EvalObserver for () {}
@@ -868,6 +877,23 @@ pub fn evaluate(
     source: &mut dyn PairSource,
     cfg: &EvalConfig,
     observer: &mut dyn EvalObserver,
+) -> Result<EvalReport> {
+    evaluate_from(methods, pairs, source, cfg, observer, &BTreeMap::new())
+}
+
+/// [`evaluate`], continuing an evaluation that stopped: `done` holds the records of the pairs
+/// already evaluated, by their index in `pairs`, one per method in `methods`' order. Those
+/// pairs are not evaluated again; entries that do not match their pair or the methods are
+/// ignored (evaluated anew). Every random stream is derived from the pair itself, so the
+/// report equals that of an uninterrupted run, costs aside (wall times, and
+/// `frames_described`: a frame that an earlier pair shared is described again).
+pub fn evaluate_from(
+    methods: &[EvalMethod],
+    pairs: &[Pair],
+    source: &mut dyn PairSource,
+    cfg: &EvalConfig,
+    observer: &mut dyn EvalObserver,
+    done: &BTreeMap<usize, Vec<PairRecord>>,
 ) -> Result<EvalReport> {
     cfg.validate()?;
     if methods.is_empty() {
@@ -902,7 +928,26 @@ pub fn evaluate(
         vec![HashMap::new(); methods.len()];
     let mut records = Vec::with_capacity(pairs.len() * methods.len());
 
+    let reusable = |i: usize, pair: &Pair| {
+        done.get(&i).filter(|rs| {
+            rs.len() == methods.len()
+                && rs.iter().zip(methods).all(|(r, m)| {
+                    r.method == m.name
+                        && r.sequence == pair.sequence
+                        && r.t0 == pair.t0
+                        && r.t1 == pair.t1
+                })
+        })
+    };
     for (i, pair) in pairs.iter().enumerate() {
+        if i > 0 && observer.should_stop() {
+            break;
+        }
+        if let Some(rs) = reusable(i, pair) {
+            records.extend(rs.iter().cloned());
+            continue;
+        }
+        let first_record = records.len();
         let truth = source.ground_truth(pair);
         let distance = truth.as_ref().ok().map(|t| t.translation.vector.norm());
         let keys = [
@@ -1053,6 +1098,7 @@ pub fn evaluate(
             observer.on_record(&record);
             records.push(record);
         }
+        observer.on_pair_done(i, &records[first_record..]);
         for key in &keys {
             if last_use.get(key) == Some(&i) {
                 frames.remove(key);
@@ -1065,7 +1111,9 @@ pub fn evaluate(
             }
         }
     }
-    Ok(summarize(records, &names, cfg))
+    let mut report = summarize(records, &names, cfg);
+    report.num_pairs_listed = pairs.len();
+    Ok(report)
 }
 
 #[cfg(test)]

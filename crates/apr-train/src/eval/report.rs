@@ -153,6 +153,22 @@ pub struct EvalReport {
     pub methods: Vec<MethodSummary>,
     /// Every (pair, method) record, pair-major.
     pub records: Vec<PairRecord>,
+    /// Pairs the evaluation was asked for; more than the records cover when it was stopped
+    /// before the end ([`EvalReport::is_partial`]).
+    #[serde(default)]
+    pub num_pairs_listed: usize,
+}
+
+impl EvalReport {
+    /// Pairs with records.
+    pub fn num_pairs_done(&self) -> usize {
+        self.records.len() / self.methods.len().max(1)
+    }
+
+    /// Whether the evaluation stopped before its last pair.
+    pub fn is_partial(&self) -> bool {
+        self.num_pairs_done() < self.num_pairs_listed
+    }
 }
 
 fn bin_of(bins: &[[f64; 2]], d: Option<f64>) -> Option<usize> {
@@ -247,10 +263,12 @@ pub fn summarize(records: Vec<PairRecord>, methods: &[String], cfg: &EvalConfig)
             }
         })
         .collect();
+    let num_pairs_listed = records.len() / methods.len().max(1);
     EvalReport {
         config: cfg.clone(),
         methods: summaries,
         records,
+        num_pairs_listed,
     }
 }
 
@@ -471,13 +489,22 @@ impl EvalReport {
     /// Table 1, Table 3, the failure table and the per-stage timing table.
     pub fn to_markdown(&self, title: &str, preamble: &[String]) -> String {
         let mut s = format!("# {title}\n\n");
+        if self.is_partial() {
+            let _ = writeln!(
+                s,
+                "**Partial: {} of the {} pairs were evaluated** (the run was stopped; `--resume` \
+                 continues it). Every table covers those pairs only.\n",
+                self.num_pairs_done(),
+                self.num_pairs_listed
+            );
+        }
         for line in preamble {
             let _ = writeln!(s, "{line}  ");
         }
         let describe = |r: &apr_register::RansacConfig| {
             format!(
                 "{} m, n = {}, EdgeLength {}, Distance {}, mutual filter {}, at most {} \
-                 iterations ({:?})",
+                 iterations ({})",
                 r.max_correspondence_distance,
                 r.ransac_n,
                 r.edge_length_similarity
@@ -486,7 +513,12 @@ impl EvalReport {
                     .map_or("off".to_string(), |v| format!("{v} m")),
                 if r.mutual_filter { "on" } else { "off" },
                 r.max_iterations,
-                r.criteria
+                match r.criteria {
+                    apr_register::RansacCriteria::Confidence { confidence } =>
+                        format!("stop at confidence {confidence}"),
+                    apr_register::RansacCriteria::MaxValidation { max_validation } =>
+                        format!("stop after {max_validation} validated hypotheses"),
+                }
             )
         };
         let _ =

@@ -158,6 +158,10 @@ fn quick_config() -> EvalConfig {
 struct Recorder {
     started: Option<(usize, Vec<String>)>,
     seen: Vec<PairRecord>,
+    /// Stop once this many records were seen.
+    stop_after: Option<usize>,
+    /// `on_pair_done` calls: the pair's index and its number of records.
+    pairs_done: Vec<(usize, usize)>,
 }
 
 impl EvalObserver for Recorder {
@@ -167,6 +171,100 @@ impl EvalObserver for Recorder {
     fn on_record(&mut self, record: &PairRecord) {
         self.seen.push(record.clone());
     }
+    fn should_stop(&mut self) -> bool {
+        self.stop_after.is_some_and(|n| self.seen.len() >= n)
+    }
+    fn on_pair_done(&mut self, index: usize, records: &[PairRecord]) {
+        self.pairs_done.push((index, records.len()));
+    }
+}
+
+/// Records without their costs (wall times, and which record described a frame first: a
+/// continued run describes again the frames its first pairs shared).
+fn timeless(records: &[PairRecord]) -> Vec<PairRecord> {
+    records
+        .iter()
+        .map(|r| PairRecord {
+            frames_described: 0,
+            features_s: 0.0,
+            registration_s: 0.0,
+            matching_s: r.matching_s.map(|_| 0.0),
+            ransac_s: r.ransac_s.map(|_| 0.0),
+            icp_s: r.icp_s.map(|_| 0.0),
+            ..r.clone()
+        })
+        .collect()
+}
+
+/// An evaluation stopped after two pairs reports those two as partial; continued from their
+/// records it evaluates only the other pairs and ends with the uninterrupted report.
+#[test]
+fn a_stopped_evaluation_continues_to_the_uninterrupted_report() {
+    let (whole, _, _) = run_fixture();
+    assert!(!whole.is_partial());
+    assert_eq!(whole.num_pairs_listed, 5);
+    let second_fpfh = EvalMethod {
+        name: "FPFH-2".to_string(),
+        ..EvalMethod::fpfh()
+    };
+    let methods = [EvalMethod::fpfh(), second_fpfh];
+    let (mut source, pairs) = fixture();
+    let whole2 = evaluate(&methods, &pairs, &mut source, &quick_config(), &mut ()).unwrap();
+    let (mut source, pairs) = fixture();
+    let mut first = Recorder {
+        stop_after: Some(4),
+        ..Recorder::default()
+    };
+    let part = evaluate(&methods, &pairs, &mut source, &quick_config(), &mut first).unwrap();
+    assert!(part.is_partial());
+    assert_eq!((part.num_pairs_done(), part.num_pairs_listed), (2, 5));
+    assert!(
+        part.to_markdown("t", &[])
+            .contains("Partial: 2 of the 5 pairs")
+    );
+    assert_eq!(timeless(&part.records), timeless(&whole2.records[..4]));
+    let done: BTreeMap<usize, Vec<PairRecord>> = part
+        .records
+        .chunks(2)
+        .enumerate()
+        .map(|(i, c)| (i, c.to_vec()))
+        .collect();
+    let (mut source, pairs) = fixture();
+    let mut second = Recorder::default();
+    let rest = evaluate_from(
+        &methods,
+        &pairs,
+        &mut source,
+        &quick_config(),
+        &mut second,
+        &done,
+    )
+    .unwrap();
+    assert_eq!(
+        second.seen.len(),
+        6,
+        "only the three pairs left are evaluated"
+    );
+    assert_eq!(first.pairs_done, [(0, 2), (1, 2)]);
+    assert_eq!(second.pairs_done, [(2, 2), (3, 2), (4, 2)]);
+    assert!(!rest.is_partial());
+    assert_eq!(timeless(&rest.records), timeless(&whole2.records));
+    assert_eq!(rest.table3_markdown(), whole2.table3_markdown());
+    // Records that do not belong to their pair are evaluated anew.
+    let mut wrong = done.clone();
+    wrong.get_mut(&1).unwrap()[0].t1 = 77;
+    let mut third = Recorder::default();
+    let (mut source, pairs) = fixture();
+    evaluate_from(
+        &methods,
+        &pairs,
+        &mut source,
+        &quick_config(),
+        &mut third,
+        &wrong,
+    )
+    .unwrap();
+    assert_eq!(third.seen.len(), 8);
 }
 
 fn run_fixture() -> (EvalReport, FakeSource, Recorder) {

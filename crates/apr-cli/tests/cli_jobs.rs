@@ -1,5 +1,6 @@
-//! End-to-end tests of `apr train` as a user drives it (stopped by SIGINT, killed by SIGKILL,
-//! resumed, failing before its first step) and of `apr eval` on pairs that cannot be loaded.
+//! End-to-end tests of the long jobs as a user drives them: `apr train` stopped by SIGINT,
+//! killed by SIGKILL, resumed, failing before its first step; `apr eval` killed and resumed,
+//! and on pairs that cannot be loaded.
 //! Every run trains a tiny FCGF on two small simulated sequences (16 beams, written by `apr
 //! synth` into a temporary folder), so the file needs no dataset.
 
@@ -301,4 +302,99 @@ fn eval_fails_when_no_pair_can_be_loaded() {
         err.contains("far.csv:3") && err.contains("t0 = t1 = 7"),
         "{err}"
     );
+}
+
+/// `results.csv` without the columns that measure cost (wall times, frames described).
+fn outcome_columns(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = header
+        .iter()
+        .enumerate()
+        .filter(|(_, h)| !h.ends_with("_s") && **h != "frames_described")
+        .map(|(i, _)| i)
+        .collect();
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| f[i].to_string()).collect()
+        })
+        .collect()
+}
+
+/// An evaluation killed after some pairs continues with `--resume` to the uninterrupted
+/// report; `--resume` with other options is refused; a new evaluation into the same folder
+/// removes the old one's outputs first.
+#[test]
+fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
+    let data = dataset().join("data");
+    let dir = tempfile::tempdir().unwrap();
+    let list = dir.path().join("pairs.csv");
+    let pairs: String = (0..6)
+        .map(|k| format!("00,{},{}\n", 5 + 8 * k, 9 + 8 * k))
+        .collect();
+    std::fs::write(&list, format!("sequence,t0,t1\n{pairs}")).unwrap();
+    let eval = |out: &str, extra: &[&str]| {
+        apr()
+            .arg("eval")
+            .arg("--pairs")
+            .arg(&list)
+            .arg("--dataset")
+            .arg(&data)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = eval("whole", &[]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let whole = outcome_columns(&dir.path().join("whole/results.csv"));
+    assert_eq!(whole.len(), 6);
+
+    // What a kill during the fourth pair leaves: the settings, three pairs, a torn line.
+    let run = dir.path().join("killed");
+    let out = eval("killed", &[]);
+    assert!(out.status.success());
+    let log = std::fs::read_to_string(run.join("records.jsonl")).unwrap();
+    let lines: Vec<&str> = log.lines().collect();
+    assert_eq!(lines.len(), 7, "{log}");
+    let torn = &lines[4][..lines[4].len() / 2];
+    std::fs::write(
+        run.join("records.jsonl"),
+        format!("{}\n{torn}", lines[..4].join("\n")),
+    )
+    .unwrap();
+    for f in ["report.md", "results.csv"] {
+        std::fs::remove_file(run.join(f)).unwrap();
+    }
+
+    let out = eval("killed", &["--resume", "--seed", "1"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("`seed` differs"), "{err}");
+
+    let out = eval("killed", &["--resume"]);
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("3 of the 6 pairs"), "{err}");
+    assert_eq!(outcome_columns(&run.join("results.csv")), whole);
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(!md.contains("Partial"), "{md}");
+    assert_eq!(
+        std::fs::read_to_string(run.join("records.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        7
+    );
+
+    // A new evaluation (no --resume) into a used folder starts from an empty one.
+    let stale = run.join("bev").join("stale.png");
+    std::fs::write(&stale, b"old").unwrap();
+    let out = eval("killed", &["--max-pairs", "2"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(!stale.exists());
+    assert_eq!(outcome_columns(&run.join("results.csv")).len(), 2);
 }
