@@ -7,9 +7,10 @@
 //! current sources first; a path into the target folder from another package could run a stale
 //! binary, or none (`cargo test -p other` does not build apr-cli's binary).
 //!
-//! Without the shipped models (`models/*.safetensors` at the repository root) the demo must
-//! refuse with a message naming the missing file; that is checked, and the rest is skipped
-//! with a note.
+//! The demo runs in an empty temporary working directory without `--models` or `APR_MODELS`,
+//! as an installed `apr` would: it must find the shipped models of the workspace it was built
+//! from. Without them (`models/*.safetensors` at the repository root) it must refuse with a
+//! message naming the missing file; that is checked, and the rest is skipped with a note.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -31,8 +32,8 @@ fn demo_quick_writes_consistent_plausible_tables() {
         .args(["demo", "--quick", "--random-init", "--threads", "2"])
         .arg("--out")
         .arg(&out)
-        .arg("--models")
-        .arg(&models)
+        .current_dir(dir.path())
+        .env_remove("APR_MODELS")
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&run.stdout);

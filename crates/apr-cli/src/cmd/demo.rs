@@ -29,8 +29,11 @@
 //! 5. Prints Table 3 (RR per distance bin, normal criterion) and Table 1.
 //!
 //! The models are encoder checkpoints written by `apr train` from `configs/fcgf-synth.toml`,
-//! `configs/fcgf-apr-a-synth.toml` and `configs/fcgf-apr-s-synth.toml`; `--models DIR` looks
-//! for them elsewhere.
+//! `configs/fcgf-apr-a-synth.toml` and `configs/fcgf-apr-s-synth.toml`. They are looked up, in
+//! this order: `--models DIR` when given (and only there); the folder named by the environment
+//! variable `APR_MODELS`; `models/` in the working directory; the `models/` folder of the
+//! workspace this binary was built from (its path is compiled in), so that an installed `apr`
+//! (`cargo install --path crates/apr-cli`) runs its main job from any directory.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -82,9 +85,10 @@ pub struct Args {
     /// One pair per distance bin and a RANSAC budget of 1 000 000 (about a minute).
     #[arg(long)]
     pub quick: bool,
-    /// Folder holding the shipped encoder checkpoints.
-    #[arg(long, default_value = "models")]
-    pub models: PathBuf,
+    /// Folder holding the shipped encoder checkpoints (default: `$APR_MODELS`, else `models/`
+    /// here, else the `models/` of the workspace `apr` was built from).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
     /// Also evaluate the seeded, untrained encoder of the FCGF config (`FCGF untrained`).
     #[arg(long)]
     pub random_init: bool,
@@ -150,8 +154,8 @@ fn check_models(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
                 p.is_file(),
                 "{} is missing: `apr demo` evaluates the encoders shipped in the repository \
                  (written by `apr train --config {config}`, then copied from \
-                 runs/<name>/checkpoints/encoder.safetensors). Run the demo from the \
-                 repository root, or pass --models DIR",
+                 runs/<name>/checkpoints/encoder.safetensors); pass --models DIR or set \
+                 APR_MODELS to the folder that holds them",
                 p.display()
             );
             Ok((name.to_string(), p))
@@ -159,11 +163,49 @@ fn check_models(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
         .collect()
 }
 
+/// The folders searched for the shipped models when `--models` is not given, in order (module
+/// docs), each with where it came from.
+fn model_folders() -> Vec<(PathBuf, &'static str)> {
+    let mut v = Vec::new();
+    if let Some(dir) = std::env::var_os("APR_MODELS") {
+        v.push((PathBuf::from(dir), "$APR_MODELS"));
+    }
+    v.push((PathBuf::from("models"), "the working directory"));
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    v.push((built, "the workspace apr was built from"));
+    v
+}
+
+/// The shipped models: from `given` only when set, else from the first folder of
+/// [`model_folders`] that holds all of them.
+fn find_models(given: Option<&Path>) -> anyhow::Result<Vec<(String, PathBuf)>> {
+    if let Some(dir) = given {
+        return check_models(dir);
+    }
+    let folders = model_folders();
+    for (dir, _) in &folders {
+        if let Ok(m) = check_models(dir) {
+            return Ok(m);
+        }
+    }
+    let (first, _) = &folders[0];
+    check_models(first).with_context(|| {
+        format!(
+            "no folder holds the shipped models; searched {}",
+            folders
+                .iter()
+                .map(|(d, why)| format!("{} ({why})", d.display()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    })
+}
+
 /// Runs `apr demo`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     set_threads(args.threads)?;
     let started = Instant::now();
-    let models = check_models(&args.models)?;
+    let models = find_models(args.models.as_deref())?;
     let mut methods = vec![EvalMethod::fpfh()];
     let mut fcgf_config = None;
     for (name, path) in &models {
