@@ -27,7 +27,12 @@ use clap::{Parser, Subcommand};
 
 /// Registration of LiDAR scans far apart, with APR-trained features.
 #[derive(Debug, Parser)]
-#[command(name = "apr", version, about, propagate_version = true)]
+#[command(
+    name = "apr",
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("APR_GIT_REVISION"), ")"),
+    about,
+    propagate_version = true
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -63,6 +68,24 @@ enum Command {
     Demo(cmd::demo::Args),
 }
 
+/// The error's context chain joined by ": ", each cause once: the library errors print their
+/// source inside their own message (`path: cause`) and also return it as `source()`, which
+/// `{:#}` would print a second time.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.ends_with(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
+}
+
 fn main() {
     apr_sparse::runtime::tune();
     tracing_subscriber::fmt()
@@ -71,6 +94,7 @@ fn main() {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
@@ -89,12 +113,12 @@ fn main() {
         Command::Demo(a) => cmd::demo::run(a),
     };
     if let Err(e) = result {
+        // One line: the context chain, each cause once.
         if let Some(s) = e.downcast_ref::<stop::Stopped>() {
             eprintln!("{s}");
             std::process::exit(stop::EXIT_STOPPED);
         }
-        // One line: the context chain joined by ": ".
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", one_line(&e));
         std::process::exit(1);
     }
 }

@@ -118,4 +118,43 @@ fn malformed_files_exit_1_with_one_line_naming_the_file() {
         assert!(err.contains(name) && err.contains(what), "{err}");
     }
     assert!(!out_ply.exists(), "a failed conversion writes nothing");
+    // A missing file: its cause is printed once, not once per layer of the error chain.
+    let missing = dir.path().join("missing.bin");
+    let err = text(&apr(&[Path::new("info"), &missing]).stderr);
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
+    assert!(err.contains("missing.bin"), "{err}");
+}
+
+/// Options that would be silently wrong are refused: `apr view` writes PNG bytes only under a
+/// `.png` name, and `apr register --features` cannot be combined with `--weights`.
+#[test]
+fn misleading_options_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = dir.path().join("a.bin");
+    io::write(&cloud, &sample()).unwrap();
+    let jpg = dir.path().join("view.jpg");
+    let out = apr(&[Path::new("view"), &cloud, Path::new("--out"), &jpg]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("view.jpg") && err.contains("PNG"), "{err}");
+    assert!(!jpg.exists());
+    let png = dir.path().join("view.png");
+    let out = apr(&[Path::new("view"), &cloud, Path::new("--out"), &png]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    let out = apr(&[
+        Path::new("register"),
+        &cloud,
+        &cloud,
+        Path::new("--features"),
+        Path::new("fpfh"),
+        Path::new("--weights"),
+        Path::new("w.safetensors"),
+    ]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--features") && err.contains("--weights"),
+        "{err}"
+    );
 }

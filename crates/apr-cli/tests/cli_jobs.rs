@@ -163,10 +163,26 @@ fn interrupted_and_killed_runs_resume_to_the_uninterrupted_curve() {
     let runs = dir.path().join("runs");
 
     let out = train(&config(dir.path(), "whole", &data), &runs)
+        .args(["--log-every", "2"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", text(&out.stderr));
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    // A log that is not a terminal gets a line every `--log-every` steps, without ANSI codes.
+    let step_lines = err
+        .lines()
+        .filter(|l| l.trim_start().starts_with("step "))
+        .count();
+    assert_eq!(step_lines, 4, "{err}");
+    assert!(!err.contains('\u{1b}'), "{err}");
     let whole = curve(&runs.join("whole/metrics.jsonl"));
+    // The run names the code that ran: the revision compiled into the binary.
+    let version = text(&apr().arg("--version").output().unwrap().stdout);
+    let revision = std::fs::read_to_string(runs.join("whole/git-revision")).unwrap();
+    assert!(
+        !revision.trim().is_empty() && version.contains(&format!("({})", revision.trim())),
+        "{version} / {revision}"
+    );
     assert_eq!(
         whole.iter().filter(|v| v["type"] == "step").count(),
         8,

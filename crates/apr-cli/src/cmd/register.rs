@@ -40,8 +40,8 @@ pub struct Args {
     /// Voxel edge [m]; the search radii and thresholds scale with it.
     #[arg(long, default_value_t = 0.3)]
     pub voxel: f32,
-    /// Descriptor for the correspondences.
-    #[arg(long, value_enum, default_value_t = FeatureKind::Fpfh)]
+    /// Hand-crafted descriptor for the correspondences (`--weights` gives learned ones instead).
+    #[arg(long, value_enum, default_value_t = FeatureKind::Fpfh, conflicts_with = "weights")]
     pub features: FeatureKind,
     /// Learned descriptors instead of FPFH: an encoder checkpoint of `apr train`.
     #[arg(long)]

@@ -7,7 +7,8 @@
 //!
 //! The run directory `runs/<name>/` (`--runs-dir` moves it) holds:
 //! * `config.toml`: the resolved config (every key, defaults filled in);
-//! * `git-revision`: the revision of the checkout (`git describe --always --dirty`);
+//! * `git-revision`: the revision the `apr` binary was built from (`git describe --always
+//!   --dirty` at build time, `build.rs`);
 //! * `metrics.jsonl`: one JSON object per line, `"type"` = `step`, `validation` or `epoch`
 //!   (the learning curve);
 //! * `checkpoints/`: `last.safetensors` (resume point), `<stage>-best.safetensors`,
@@ -55,6 +56,11 @@ pub struct Args {
     /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
     #[arg(long)]
     threads: Option<usize>,
+    /// Print a line every this many steps (loss, learning rate, step time); 0: none. Default:
+    /// 10 when stderr is not a terminal (a log file), 0 on a terminal (the progress bar shows
+    /// them).
+    #[arg(long, value_name = "STEPS")]
+    log_every: Option<u64>,
 }
 
 /// Runs `apr train`.
@@ -117,7 +123,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     config.validate()?;
     let fresh_dir = resume_from.is_none() && !run_dir.exists();
-    let result = train(&config, &run_dir, resume_from.as_deref());
+    let log_every =
+        args.log_every
+            .unwrap_or(if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+                0
+            } else {
+                10
+            });
+    let result = train(&config, &run_dir, resume_from.as_deref(), log_every);
     if let Err(e) = &result
         && fresh_dir
         && e.downcast_ref::<crate::stop::Stopped>().is_none()
@@ -138,6 +151,7 @@ fn train(
     config: &ExperimentConfig,
     run_dir: &Path,
     resume_from: Option<&Path>,
+    log_every: u64,
 ) -> anyhow::Result<()> {
     crate::stop::install("after this step")?;
     let checkpoints = run_dir.join("checkpoints");
@@ -188,6 +202,7 @@ fn train(
         metrics_path: metrics.clone(),
         bar: None,
         error: None,
+        log_every,
     };
     let outcome = trainer.run(&mut observer);
     if let Some(bar) = observer.bar.take() {
@@ -254,14 +269,9 @@ fn remove_stale_temporaries(dir: &Path) {
     }
 }
 
+/// The git revision the binary was built from (`build.rs`), with a newline.
 fn git_revision() -> String {
-    let out = std::process::Command::new("git")
-        .args(["describe", "--always", "--dirty", "--abbrev=40"])
-        .output();
-    match out {
-        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).trim().to_string() + "\n",
-        _ => "unknown (not a git checkout, or git is missing)\n".to_string(),
-    }
+    format!("{}\n", env!("APR_GIT_REVISION"))
 }
 
 /// Keeps the lines of `metrics.jsonl` up to `global_step` (the resumed checkpoint's).
@@ -344,6 +354,8 @@ struct CliObserver {
     metrics_path: PathBuf,
     bar: Option<ProgressBar>,
     error: Option<anyhow::Error>,
+    /// A line every this many steps (0: none).
+    log_every: u64,
 }
 
 impl CliObserver {
@@ -408,6 +420,25 @@ impl Observer for CliObserver {
 
     fn on_step(&mut self, r: &StepRecord) {
         self.write("step", r);
+        if self.log_every > 0 && r.global_step.is_multiple_of(self.log_every) {
+            let t = &r.outcome.timing;
+            self.say(format!(
+                "  step {} (`{}` epoch {} step {}/{}): loss {}, lr {:.2e}, {:.2} s{}",
+                r.global_step,
+                r.stage,
+                r.epoch + 1,
+                r.step + 1,
+                r.num_steps,
+                r.outcome
+                    .loss
+                    .map_or_else(|| "-".to_string(), |l| format!("{:.4}", l.total)),
+                r.learning_rate,
+                t.data + t.forward + t.backward + t.optimiser,
+                r.outcome
+                    .skipped
+                    .map_or(String::new(), |s| format!(" [skipped: {s:?}]"))
+            ));
+        }
         if let Some(b) = &self.bar {
             let loss = r
                 .outcome

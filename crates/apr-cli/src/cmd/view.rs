@@ -32,7 +32,7 @@ pub struct Args {
     /// Point-cloud files (any format `apr info` reads).
     #[arg(required = true)]
     files: Vec<PathBuf>,
-    /// The PNG to write.
+    /// The PNG to write (its name must end in `.png`).
     #[arg(long)]
     out: PathBuf,
     /// KITTI-style pose file (3×4 per line); each file's numeric stem picks its line.
@@ -68,6 +68,15 @@ fn frame_index(path: &Path) -> anyhow::Result<usize> {
 
 /// Runs `apr view`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let is_png = args
+        .out
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    anyhow::ensure!(
+        is_png,
+        "--out {}: apr view writes PNG images only; name the file *.png",
+        args.out.display()
+    );
     let poses: Option<Vec<Pose>> = match &args.poses {
         None => None,
         Some(p) => {
