@@ -66,6 +66,11 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Simulate, distil and evaluate FPFH, FCGF, FCGF+APR(a) and FCGF+APR(s) with no dataset (minutes).
     Demo(cmd::demo::Args),
+    /// Print a shell completion script: `apr completions bash > ~/.local/share/bash-completion/completions/apr`.
+    Completions {
+        /// The shell.
+        shell: clap_complete::Shell,
+    },
 }
 
 /// The error's context chain joined by ": ", each cause once: the library errors print their
@@ -111,6 +116,11 @@ fn main() {
         Command::View(a) => cmd::view::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Demo(a) => cmd::demo::run(a),
+        Command::Completions { shell } => {
+            use clap::CommandFactory;
+            clap_complete::generate(shell, &mut Cli::command(), "apr", &mut std::io::stdout());
+            Ok(())
+        }
     };
     if let Err(e) = result {
         // One line: the context chain, each cause once.

@@ -158,3 +158,18 @@ fn misleading_options_are_refused() {
         "{err}"
     );
 }
+
+/// `apr completions SHELL` prints a script that knows the subcommands and their flags.
+#[test]
+fn completions_know_the_subcommands() {
+    for shell in ["bash", "zsh", "fish"] {
+        let out = apr(&[Path::new("completions"), Path::new(shell)]);
+        assert!(out.status.success(), "{shell}: {}", text(&out.stderr));
+        let script = text(&out.stdout);
+        for word in ["demo", "eval", "train", "--heading-search", "--resume"] {
+            assert!(script.contains(word), "{shell} lacks {word}");
+        }
+    }
+    let out = apr(&[Path::new("completions"), Path::new("tcsh")]);
+    assert_eq!(out.status.code(), Some(2));
+}

@@ -414,3 +414,47 @@ fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
     assert!(!stale.exists());
     assert_eq!(outcome_columns(&run.join("results.csv")).len(), 2);
 }
+
+/// `apr register --json` prints one JSON object with the estimate, the RANSAC summary, the
+/// stage times and, with `--gt`, the verdicts; the text output carries the same numbers.
+#[test]
+fn register_prints_json_for_scripts() {
+    let data = dataset().join("data/sequences/00/velodyne");
+    let a = data.join("000010.bin");
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.txt");
+    std::fs::write(&gt, "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    let out = apr()
+        .arg("register")
+        .arg(&a)
+        .arg(&a)
+        .arg("--gt")
+        .arg(&gt)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert_eq!(stdout.lines().count(), 1, "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["descriptor"], "FPFH");
+    assert_eq!(v["voxel_m"], 0.3);
+    let t = &v["target_from_source"];
+    for r in 0..3 {
+        assert!(t[r][3].as_f64().unwrap().abs() < 0.1, "{t}");
+    }
+    assert!(v["ransac"]["inliers"].as_u64().unwrap() > 0);
+    assert!(v["time_ms"]["total"].as_f64().unwrap() > 0.0);
+    assert_eq!(v["verdicts"][0]["stage"], "RANSAC");
+    assert_eq!(v["verdicts"][0]["normal"], true);
+    let out = apr().arg("register").arg(&a).arg(&a).output().unwrap();
+    let text_out = text(&out.stdout);
+    assert!(text_out.contains("target_from_source ="), "{text_out}");
+    assert!(
+        text_out.contains(&format!(
+            "{} / {} inliers",
+            v["ransac"]["inliers"], v["ransac"]["correspondences"]
+        )),
+        "{text_out}"
+    );
+}

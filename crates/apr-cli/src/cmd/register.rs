@@ -20,7 +20,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use apr_cloud::Pose;
 use apr_register::{
-    FpfhRegistrationConfig, SuccessCriterion, encode_aligned_pair_ply, pose_error, register_fpfh,
+    FpfhRegistrationConfig, Registration, SuccessCriterion, encode_aligned_pair_ply, pose_error,
+    register_fpfh,
 };
 
 /// Descriptor used for the correspondences.
@@ -61,6 +62,12 @@ pub struct Args {
     /// RANSAC seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Print the result as one JSON object instead of text: `descriptor`, `points`, `voxels`,
+    /// `voxel_m`, `target_from_source` (4 × 4, row-major), `ransac` and `icp` (inliers,
+    /// correspondences, inlier ratio, RMSE [m], iterations, converged), `time_ms`, and with
+    /// `--gt` the `verdicts` per stage.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Reads a 4×4 or 3×4 row-major text matrix (whitespace or commas between numbers).
@@ -121,33 +128,132 @@ fn ms(d: std::time::Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-fn print_matrix(pose: &Pose) {
-    println!("target_from_source =");
-    let m = pose.to_homogeneous();
-    for r in 0..4 {
-        println!(
-            "  {:>13.9} {:>13.9} {:>13.9} {:>13.6}",
-            m[(r, 0)],
-            m[(r, 1)],
-            m[(r, 2)],
-            m[(r, 3)]
-        );
-    }
+/// What one registration printed: the same fields as text or as JSON (`--json`), from either
+/// descriptor path.
+struct Summary {
+    descriptor: String,
+    points: [usize; 2],
+    voxels: [usize; 2],
+    voxel_m: f32,
+    estimate: Pose,
+    ransac: Registration,
+    icp: Option<Registration>,
+    /// (stage, milliseconds), in order.
+    time_ms: Vec<(&'static str, f64)>,
+    truth: Option<Pose>,
 }
 
-fn print_verdicts(stages: &[(&str, Pose)], truth: &Pose) {
-    for (name, estimate) in stages {
-        let e = pose_error(estimate, truth);
-        let verdicts: Vec<String> = SuccessCriterion::NAMED
-            .iter()
-            .map(|(n, c)| format!("{n} {}", if c.accepts(&e) { "ok" } else { "FAIL" }))
-            .collect();
+fn registration_json(r: &Registration) -> serde_json::Value {
+    serde_json::json!({
+        "inliers": r.num_inliers,
+        "correspondences": r.num_correspondences,
+        "inlier_ratio": r.inlier_ratio,
+        "inlier_rmse_m": r.inlier_rmse,
+        "iterations": r.num_iterations,
+        "converged": r.converged,
+    })
+}
+
+impl Summary {
+    /// The stages with their estimates (RANSAC, then ICP when it ran).
+    fn stages(&self) -> Vec<(&'static str, Pose)> {
+        let mut v = vec![("RANSAC", self.ransac.target_from_source)];
+        if let Some(icp) = &self.icp {
+            v.push(("ICP", icp.target_from_source));
+        }
+        v
+    }
+
+    fn print_text(&self) {
+        println!("target_from_source =");
+        let m = self.estimate.to_homogeneous();
+        for r in 0..4 {
+            println!(
+                "  {:>13.9} {:>13.9} {:>13.9} {:>13.6}",
+                m[(r, 0)],
+                m[(r, 1)],
+                m[(r, 2)],
+                m[(r, 3)]
+            );
+        }
         println!(
-            "{name}: RRE {:.4} deg, RTE {:.4} m: {}",
-            e.rre_deg,
-            e.rte_m,
-            verdicts.join(", ")
+            "points: source {} -> {}, target {} -> {} voxels at {} m; {}",
+            self.points[0],
+            self.voxels[0],
+            self.points[1],
+            self.voxels[1],
+            self.voxel_m,
+            self.descriptor
         );
+        println!("RANSAC: {}", self.ransac);
+        if let Some(icp) = &self.icp {
+            println!("ICP:    {icp}");
+        }
+        let times: Vec<String> = self
+            .time_ms
+            .iter()
+            .map(|(n, t)| format!("{n} {t:.1}"))
+            .collect();
+        println!("time [ms]: {}", times.join(", "));
+        if let Some(truth) = &self.truth {
+            for (name, estimate) in self.stages() {
+                let e = pose_error(&estimate, truth);
+                let verdicts: Vec<String> = SuccessCriterion::NAMED
+                    .iter()
+                    .map(|(n, c)| format!("{n} {}", if c.accepts(&e) { "ok" } else { "FAIL" }))
+                    .collect();
+                println!(
+                    "{name}: RRE {:.4} deg, RTE {:.4} m: {}",
+                    e.rre_deg,
+                    e.rte_m,
+                    verdicts.join(", ")
+                );
+            }
+        }
+    }
+
+    fn to_json(&self) -> serde_json::Value {
+        let m = self.estimate.to_homogeneous();
+        let rows: Vec<[f64; 4]> = (0..4)
+            .map(|r| [m[(r, 0)], m[(r, 1)], m[(r, 2)], m[(r, 3)]])
+            .collect();
+        let verdicts = self.truth.as_ref().map(|truth| {
+            self.stages()
+                .into_iter()
+                .map(|(name, estimate)| {
+                    let e = pose_error(&estimate, truth);
+                    let mut v = serde_json::json!({
+                        "stage": name,
+                        "rre_deg": e.rre_deg,
+                        "rte_m": e.rte_m,
+                    });
+                    for (n, c) in SuccessCriterion::NAMED {
+                        v[n] = serde_json::Value::Bool(c.accepts(&e));
+                    }
+                    v
+                })
+                .collect::<Vec<_>>()
+        });
+        serde_json::json!({
+            "descriptor": self.descriptor,
+            "points": self.points,
+            "voxels": self.voxels,
+            // The f32's shortest decimal (0.3, not 0.30000001192092896).
+            "voxel_m": self.voxel_m.to_string().parse::<f64>().unwrap_or(f64::NAN),
+            "target_from_source": rows,
+            "ransac": registration_json(&self.ransac),
+            "icp": self.icp.as_ref().map(registration_json),
+            "time_ms": self.time_ms.iter().map(|(n, t)| (n.to_string(), serde_json::json!(t))).collect::<serde_json::Map<_, _>>(),
+            "verdicts": verdicts,
+        })
+    }
+
+    fn print(&self, json: bool) {
+        if json {
+            println!("{}", self.to_json());
+        } else {
+            self.print_text();
+        }
     }
 }
 
@@ -162,7 +268,7 @@ fn write_aligned(
     let bytes = encode_aligned_pair_ply(&moved, target.positions());
     apr_cloud::io::write_atomic(path, &bytes)
         .with_context(|| format!("writing {}", path.display()))?;
-    println!(
+    eprintln!(
         "wrote {} (source orange, target blue, {} points)",
         path.display(),
         moved.len() + target.len()
@@ -189,34 +295,27 @@ fn run_learned(
     }
     let (s, t, reg) =
         apr_train::eval::register_pair(&method, source, target, &cfg).context("registering")?;
-    print_matrix(&reg.estimate);
-    println!(
-        "points: source {} -> {}, target {} -> {} voxels at {voxel} m; {}-d learned descriptors \
-         ({})",
-        source.len(),
-        s.points.len(),
-        target.len(),
-        t.points.len(),
-        s.dim,
-        weights.display()
-    );
-    println!("RANSAC: {}", reg.ransac);
-    if let Some(icp) = &reg.icp {
-        println!("ICP:    {icp}");
+    let mut time_ms = vec![
+        ("descriptors", 1e3 * (s.seconds + t.seconds)),
+        ("matching", 1e3 * reg.matching_seconds),
+        ("ransac", 1e3 * reg.ransac_seconds),
+    ];
+    if let Some(icp) = reg.icp_seconds {
+        time_ms.push(("icp", 1e3 * icp));
     }
-    println!(
-        "time [ms]: descriptors {:.1}, matching+ransac{} {:.1}",
-        1e3 * (s.seconds + t.seconds),
-        if reg.icp.is_some() { "+icp" } else { "" },
-        1e3 * reg.seconds
-    );
-    if let Some(truth) = truth {
-        let mut stages = vec![("RANSAC", reg.ransac.target_from_source)];
-        if let Some(icp) = reg.icp {
-            stages.push(("ICP", icp.target_from_source));
-        }
-        print_verdicts(&stages, &truth);
+    time_ms.push(("total", 1e3 * (s.seconds + t.seconds + reg.seconds)));
+    Summary {
+        descriptor: format!("{}-d learned descriptors ({})", s.dim, weights.display()),
+        points: [source.len(), target.len()],
+        voxels: [s.points.len(), t.points.len()],
+        voxel_m: voxel,
+        estimate: reg.estimate,
+        ransac: reg.ransac,
+        icp: reg.icp,
+        time_ms,
+        truth,
     }
+    .print(args.json);
     if let Some(path) = &args.out {
         write_aligned(path, source, target, &reg.estimate)?;
     }
@@ -237,36 +336,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = config_for(args.voxel, args.icp, args.ransac_iterations, args.seed);
     let out = register_fpfh(&source, &target, &cfg).context("registering")?;
     let reg = &out.registration;
-    print_matrix(&reg.target_from_source);
-    println!(
-        "points: source {} -> {}, target {} -> {} after {} m voxels",
-        source.len(),
-        out.source.len(),
-        target.len(),
-        out.target.len(),
-        args.voxel
-    );
-    println!("RANSAC: {}", out.ransac);
-    if let Some(icp) = &out.icp {
-        println!("ICP:    {icp}");
-    }
     let t = &out.timings;
-    println!(
-        "time [ms]: voxel {:.1}, normals+fpfh {:.1}, matching {:.1}, ransac {:.1}, icp {:.1}, total {:.1}",
-        ms(t.voxel),
-        ms(t.features),
-        ms(t.matching),
-        ms(t.ransac),
-        ms(t.icp),
-        ms(t.total())
-    );
-    if let Some(truth) = truth {
-        let mut stages = vec![("RANSAC", out.ransac.target_from_source)];
-        if let Some(icp) = out.icp {
-            stages.push(("ICP", icp.target_from_source));
-        }
-        print_verdicts(&stages, &truth);
+    Summary {
+        descriptor: "FPFH".to_string(),
+        points: [source.len(), target.len()],
+        voxels: [out.source.len(), out.target.len()],
+        voxel_m: args.voxel,
+        estimate: reg.target_from_source,
+        ransac: out.ransac,
+        icp: out.icp,
+        time_ms: vec![
+            ("voxel", ms(t.voxel)),
+            ("normals+fpfh", ms(t.features)),
+            ("matching", ms(t.matching)),
+            ("ransac", ms(t.ransac)),
+            ("icp", ms(t.icp)),
+            ("total", ms(t.total())),
+        ],
+        truth,
     }
+    .print(args.json);
     if let Some(path) = &args.out {
         write_aligned(path, &source, &target, &reg.target_from_source)?;
     }
