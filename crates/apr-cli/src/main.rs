@@ -41,30 +41,73 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Print format, point count, bounds, intensity range and NaN count of point-cloud files.
+    #[command(after_help = "Examples:\n  apr info scan.bin other.pcd
+  apr info --json sequences/00/velodyne/000000.bin")]
     Info(cmd::info::Args),
     /// Register two scans (FPFH or learned descriptors + RANSAC, optional ICP); --gt: verdicts.
+    #[command(
+        after_help = "Examples:\n  apr register a.bin b.bin                            # FPFH + RANSAC
+  apr register a.bin b.bin --icp --gt gt.txt --out aligned.ply
+  apr register a.bin b.bin --weights models/fcgf-synth.safetensors --json"
+    )]
     Register(cmd::register::Args),
     /// Convert a point cloud between formats, each chosen by its file extension.
+    #[command(after_help = "Examples:\n  apr convert scan.bin scan.ply
+  apr convert cloud.pcd cloud.npy")]
     Convert(cmd::convert::Args),
     /// Distil a pair list (APR distance range, FCGF 10 m, low overlap) or check one against a root.
+    #[command(
+        after_help = "Examples:\n  apr distill --dataset data/synth --sequences 05,06 --range 5,20 --out pairs.csv
+  apr distill --dataset /data/kitti --sequences 8 --rule fixed --poses odometry --out fcgf_10m.csv
+  apr distill --dataset /data/kitti --check datasets/lokitti_50.csv"
+    )]
     Distill(cmd::distill::Args),
     /// Build one aggregated point cloud (APC) of a key frame and write it.
+    #[command(
+        after_help = "Examples:\n  apr aggregate --dataset data/synth --sequence 00 --frame 150 --out apc.ply"
+    )]
     Aggregate(cmd::aggregate::Args),
     /// Convert nuScenes v1.0 tables and LIDAR_TOP sweeps into the KITTI-style layout of APR.
+    #[command(
+        after_help = "Examples:\n  apr convert-nuscenes --nuscenes-root /data/nuscenes --tables v1.0-test --split test --out /data/nuscenes-kitti"
+    )]
     ConvertNuscenes(cmd::convert_nuscenes::Args),
     /// Train FCGF or FCGF+APR from an experiment config (runs/<name>/), or resume a run.
+    #[command(after_help = "Examples:\n  apr train --config configs/fcgf-synth.toml
+  apr train --resume fcgf-synth                  # after Ctrl-C, a kill or a crash
+  apr train --config my.toml --runs-dir /scratch/runs --log-every 50 2> train.log")]
     Train(cmd::train::Args),
     /// Write per-voxel descriptors of a scan (.npy) with trained weights, and their coordinates.
+    #[command(
+        after_help = "Examples:\n  apr features scan.bin --weights models/fcgf-synth.safetensors --out f.npy"
+    )]
     Features(cmd::features::Args),
     /// Time whole components on any scan (FCGF forward/backward), medians of repeats.
+    #[command(after_help = "Examples:\n  apr bench fcgf scan.bin
+  apr bench train-step a.bin b.bin --config configs/fcgf-synth.toml --repeats 5")]
     Bench(cmd::bench::Args),
     /// Simulate LiDAR sequences in a procedural town (KITTI or nuScenes layout, seeded).
+    #[command(
+        after_help = "Examples:\n  apr synth --out data/synth --sequences 7 --frames 300 --seed 0   # the shipped models' data
+  apr synth --out data/synth-nu --sensor hdl32 --frames 80"
+    )]
     Synth(cmd::synth::Args),
     /// Draw point clouds from above into a PNG (one colour per cloud, or by height).
+    #[command(after_help = "Examples:\n  apr view a.bin b.bin --out bev.png
+  apr view scan.bin --color height --max-height 3 --out scan.png")]
     View(cmd::view::Args),
     /// Evaluate trained encoders (and FPFH) on a pair list: RRE/RTE/RR tables, CSV, plots.
+    #[command(
+        after_help = "Examples:\n  apr eval --weights FCGF=models/fcgf-synth.safetensors --pairs datasets/synth0506_5_30_small.csv --dataset data/synth
+  apr eval --run runs/fcgf-synth --dataset data/synth --sequences 05,06 --range 5,50 --out runs/e
+  apr eval … --out runs/e --resume             # continue a stopped or killed evaluation"
+    )]
     Eval(cmd::eval::Args),
     /// Simulate, distil and evaluate FPFH, FCGF, FCGF+APR(a) and FCGF+APR(s) with no dataset (minutes).
+    #[command(
+        after_help = "Examples:\n  apr demo              # a few minutes on 2 cores
+  apr demo --quick      # one pair per distance bin"
+    )]
     Demo(cmd::demo::Args),
     /// Print a shell completion script: `apr completions bash > ~/.local/share/bash-completion/completions/apr`.
     Completions {

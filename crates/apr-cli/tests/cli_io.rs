@@ -173,3 +173,40 @@ fn completions_know_the_subcommands() {
     let out = apr(&[Path::new("completions"), Path::new("tcsh")]);
     assert_eq!(out.status.code(), Some(2));
 }
+
+/// Every command's help ends with examples, and the flags that parallel work has are the same
+/// everywhere (`--threads`).
+#[test]
+fn every_command_has_examples_and_threads_where_it_works_in_parallel() {
+    for cmd in [
+        "info",
+        "register",
+        "convert",
+        "distill",
+        "aggregate",
+        "convert-nuscenes",
+        "train",
+        "features",
+        "bench",
+        "synth",
+        "view",
+        "eval",
+        "demo",
+    ] {
+        let out = apr(&[Path::new(cmd), Path::new("--help")]);
+        let help = text(&out.stdout);
+        assert!(help.contains("Examples:\n  apr "), "{cmd}: {help}");
+        let parallel = !matches!(cmd, "info" | "convert" | "convert-nuscenes" | "view");
+        // `bench` has its flags on its subcommands.
+        let flags = if cmd == "bench" {
+            text(&apr(&[Path::new(cmd), Path::new("train-step"), Path::new("--help")]).stdout)
+        } else {
+            help.clone()
+        };
+        assert_eq!(flags.contains("--threads"), parallel, "{cmd}");
+        assert!(
+            !help.contains("../shared") && !help.contains(" [1]"),
+            "{cmd}: {help}"
+        );
+    }
+}

@@ -276,6 +276,71 @@ fn a_new_run_that_fails_before_its_first_step_leaves_nothing() {
     assert!(!runs.join("no-pairs").exists(), "{err}");
 }
 
+/// One dialect: the dataset root is `--dataset` (or `--root`) and a distance range `--range
+/// d1,d2` in `apr distill` as in `apr eval`.
+#[test]
+fn distill_and_eval_share_their_flags() {
+    let data = dataset().join("data");
+    let dir = tempfile::tempdir().unwrap();
+    let by_range = dir.path().join("a.csv");
+    let by_ends = dir.path().join("b.csv");
+    for (flags, out) in [
+        (vec!["--dataset", "DATA", "--range", "2,6"], &by_range),
+        (
+            vec!["--root", "DATA", "--min-dist", "2", "--max-dist", "6"],
+            &by_ends,
+        ),
+    ] {
+        let mut c = apr();
+        c.arg("distill");
+        for f in flags {
+            if f == "DATA" {
+                c.arg(&data);
+            } else {
+                c.arg(f);
+            }
+        }
+        let o = c
+            .args([
+                "--sequences",
+                "00",
+                "--psi",
+                "1",
+                "--alpha",
+                "3",
+                "--start",
+                "0",
+            ])
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", text(&o.stderr));
+    }
+    let a = std::fs::read_to_string(&by_range).unwrap();
+    let b = std::fs::read_to_string(&by_ends).unwrap();
+    let rows = |t: &str| {
+        t.lines()
+            .filter(|l| !l.starts_with('#'))
+            .map(String::from)
+            .collect::<Vec<_>>()
+    };
+    assert!(rows(&a).len() > 1, "{a}");
+    assert_eq!(rows(&a), rows(&b));
+    let o = apr()
+        .args(["eval", "--no-fpfh", "--root"])
+        .arg(&data)
+        .arg("--pairs")
+        .arg(&by_range)
+        .output()
+        .unwrap();
+    assert!(
+        text(&o.stderr).contains("nothing to evaluate"),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
 /// `apr eval` on a list none of whose pairs can be loaded fails (exit 1) and says why, after
 /// writing the per-pair reasons; a pair of one frame with itself is refused when the list is read.
 #[test]

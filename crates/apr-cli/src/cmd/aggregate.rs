@@ -28,8 +28,9 @@ pub enum Voxels {
 /// Arguments of `apr aggregate`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Dataset root (KITTI/synthetic or converted nuScenes; detected).
-    #[arg(long)]
+    /// Dataset root (KITTI/synthetic or converted nuScenes; detected). `--dataset` is the same
+    /// flag, as in `apr eval`.
+    #[arg(long, visible_alias = "dataset")]
     root: PathBuf,
     /// Sequence name (KITTI `00` or `0`; nuScenes log).
     #[arg(long)]
@@ -40,10 +41,10 @@ pub struct Args {
     /// ψ, non-key frames per side.
     #[arg(long, default_value_t = 3)]
     psi: usize,
-    /// α, spacing of the non-key frames [m].
+    /// α, spacing of the non-key frames in metres.
     #[arg(long, default_value_t = 10.0)]
     alpha: f64,
-    /// Voxel size [m].
+    /// Voxel size in metres.
     #[arg(long, default_value_t = 0.3)]
     voxel: f32,
     /// Voxelization.
@@ -67,10 +68,14 @@ pub struct Args {
     /// Also write the key frame here.
     #[arg(long)]
     key_out: Option<PathBuf>,
+    /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// Builds the APC and prints a summary.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    super::eval::set_threads(args.threads)?;
     let ds = Dataset::detect(&args.root, SequenceOptions::default())
         .with_context(|| format!("opening dataset {}", args.root.display()))?;
     let seq = ds.open(&args.sequence)?;

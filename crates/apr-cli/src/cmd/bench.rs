@@ -70,15 +70,15 @@ struct TrainStepArgs {
 /// Arguments of `apr bench fcgf`.
 #[derive(Debug, clap::Args)]
 struct FcgfArgs {
-    /// The scan (any format `apr_cloud::io::read` knows, e.g. KITTI `.bin`).
+    /// The scan (any format `apr info` reads, e.g. KITTI `.bin`).
     scan: PathBuf,
     /// Network variant: `bn2c` (ResUNetBN2C, FCGF on KITTI) or `fatbn` (ResUNetFatBN, APR).
     #[arg(long, default_value = "bn2c")]
     preset: String,
-    /// Voxel size [m].
+    /// Voxel size in metres.
     #[arg(long, default_value_t = 0.3)]
     voxel: f32,
-    /// Descriptor dimension [1].
+    /// Descriptor dimension.
     #[arg(long, default_value_t = 32)]
     out_dim: usize,
     /// Timed repetitions of each measurement (after one warm-up run).

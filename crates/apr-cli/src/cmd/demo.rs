@@ -95,7 +95,7 @@ pub struct Args {
     /// Pairs per distance bin (default 5; `--quick` 1).
     #[arg(long)]
     pub pairs_per_bin: Option<usize>,
-    /// RANSAC iteration budget [hypotheses] (default: the reference's 4 000 000; `--quick`
+    /// RANSAC iteration budget in hypotheses (default: the reference's 4 000 000; `--quick`
     /// 1 000 000).
     #[arg(long)]
     pub ransac_iterations: Option<usize>,
@@ -103,7 +103,8 @@ pub struct Args {
     /// held-out test sequence 05.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Sequence index (its seed is `apr_sim::sequence_seed(seed, index)`).
+    /// Sequence index (its world seed is derived from `--seed` and the index, as `apr synth`
+    /// derives it for the sequence of that index).
     #[arg(long, default_value_t = 5)]
     pub sequence: usize,
     /// Worker threads (default: rayon's default).

@@ -55,8 +55,8 @@ pub enum Direction {
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Dataset root (`sequences/NN/…` for KITTI and synthetic data, `<split>/sequences/<log>/…`
-    /// for converted nuScenes; detected).
-    #[arg(long)]
+    /// for converted nuScenes; detected). `--dataset` is the same flag, as in `apr eval`.
+    #[arg(long, visible_alias = "dataset")]
     root: PathBuf,
     /// Sequences, comma-separated (KITTI: `8` or `08`); default: the split's.
     #[arg(long, value_delimiter = ',')]
@@ -71,16 +71,21 @@ pub struct Args {
     /// Distillation rule.
     #[arg(long, value_enum, default_value_t = Rule::Apr)]
     rule: Rule,
-    /// d1, lower end of the distance range [m] (APR rule).
+    /// d1, lower end of the distance range in metres (APR rule).
     #[arg(long, default_value_t = 5.0)]
     min_dist: f64,
-    /// d2, upper end of the distance range [m] (APR rule; the fixed rule's distance, default 10).
+    /// d2, upper end of the distance range in metres (APR rule; the fixed rule's distance,
+    /// default 10).
     #[arg(long)]
     max_dist: Option<f64>,
+    /// Both ends at once, `d1,d2` in metres, as `apr eval --range` (instead of `--min-dist`
+    /// and `--max-dist`).
+    #[arg(long, value_parser = super::eval::parse_range, conflicts_with_all = ["min_dist", "max_dist"])]
+    range: Option<(f64, f64)>,
     /// ψ, non-key frames per side required around both frames.
     #[arg(long, default_value_t = 3)]
     psi: usize,
-    /// α, spacing of the non-key frames [m].
+    /// α, spacing of the non-key frames in metres.
     #[arg(long, default_value_t = 10.0)]
     alpha: f64,
     /// Do not require full APC neighbourhoods.
@@ -101,10 +106,10 @@ pub struct Args {
     /// Keep only pairs whose overlap is at most this ratio (LoKITTI: 0.3).
     #[arg(long)]
     max_overlap: Option<f64>,
-    /// Overlap voxel size [m].
+    /// Overlap voxel size in metres.
     #[arg(long, default_value_t = 0.3)]
     overlap_voxel: f32,
-    /// Overlap radius [m].
+    /// Overlap radius in metres.
     #[arg(long, default_value_t = 0.3)]
     overlap_radius: f32,
     /// Overlap direction.
@@ -119,6 +124,9 @@ pub struct Args {
     /// Output CSV (default: print to stdout).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 fn dataset(args: &Args) -> anyhow::Result<Dataset> {
@@ -137,8 +145,8 @@ fn dataset(args: &Args) -> anyhow::Result<Dataset> {
 fn rule(args: &Args) -> anyhow::Result<PairRule> {
     Ok(match args.rule {
         Rule::Apr => PairRule::Apr(AprPairConfig {
-            min_distance: args.min_dist,
-            max_distance: args.max_dist.unwrap_or(20.0),
+            min_distance: args.range.map_or(args.min_dist, |r| r.0),
+            max_distance: args.range.map_or(args.max_dist.unwrap_or(20.0), |r| r.1),
             num_per_side: args.psi,
             spacing: args.alpha,
             require_non_key_frames: !args.no_neighbourhood,
@@ -155,7 +163,7 @@ fn rule(args: &Args) -> anyhow::Result<PairRule> {
             }
             PairRule::Fixed {
                 config: FixedDistanceConfig {
-                    distance: args.max_dist.unwrap_or(10.0),
+                    distance: args.range.map_or(args.max_dist.unwrap_or(10.0), |r| r.1),
                     start: args.start.unwrap_or(0),
                     ..Default::default()
                 },
@@ -172,6 +180,7 @@ fn rule(args: &Args) -> anyhow::Result<PairRule> {
 
 /// Distils (or checks) and prints a summary.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    super::eval::set_threads(args.threads)?;
     let ds = dataset(&args)?;
     if let Some(list_path) = &args.check {
         let list = PairList::read(list_path)?;

@@ -77,11 +77,11 @@ pub struct Args {
     /// Pair list (CSV `sequence,t0,t1`, as `apr distill` writes).
     #[arg(long, conflicts_with = "range")]
     pub pairs: Option<PathBuf>,
-    /// Distil pairs for this distance range instead: `d1,d2` [m].
+    /// Distil pairs for this distance range instead: `d1,d2` in metres.
     #[arg(long, value_parser = parse_range)]
     pub range: Option<(f64, f64)>,
-    /// Dataset root.
-    #[arg(long)]
+    /// Dataset root (`--root` is the same flag, as in `apr distill` and `apr aggregate`).
+    #[arg(long, visible_alias = "root")]
     pub dataset: Option<PathBuf>,
     /// Sequences for `--range`, comma-separated (default: the test split, KITTI 08–10).
     #[arg(long, value_delimiter = ',')]
@@ -101,7 +101,7 @@ pub struct Args {
     /// Also evaluate each learned method's seeded, untrained initial weights.
     #[arg(long)]
     pub random_init: bool,
-    /// RANSAC iteration budget [hypotheses] (the reference: 4 000 000, never stopping early).
+    /// RANSAC iteration budget in hypotheses (the reference: 4 000 000, never stopping early).
     #[arg(long, default_value_t = 4_000_000)]
     pub ransac_iterations: usize,
     /// Match this many random voxels per cloud (`test_fcgf.py`: 5000) instead of all.
@@ -126,20 +126,21 @@ pub struct Args {
     /// Worker threads (default: rayon's default).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Also write every pair in the layout of `../shared/peers` (`DIR/NAME/{source.bin,
-    /// target.bin, gt.txt}` and `DIR/pairs.txt`), so the peers' scripts (Open3D's FPFH
-    /// pipeline) run on exactly these pairs.
+    /// Also write every pair as files (`DIR/NAME/{source.bin, target.bin, gt.txt}` and
+    /// `DIR/pairs.txt`), so that other tools (e.g. Open3D's FPFH pipeline) run on exactly
+    /// these pairs.
     #[arg(long, value_name = "DIR")]
     pub export_pairs: Option<PathBuf>,
     /// Turn every scan by a random heading about its sensor, uniform over ±180° and seeded by
     /// this value per (sequence, frame), with the ground truth adjusted: the pairs of vehicles
-    /// that meet at any heading (`apr_train::eval::turn`).
+    /// that meet at any heading.
     #[arg(long, value_name = "SEED")]
     pub turn_seed: Option<u64>,
     /// Test-time heading search for the learned encoders: describe each source scan under N
-    /// headings (360°/N apart; 12 keeps every heading within 15° of one tried), score each
-    /// (`--heading-probe`), fully register the best `--heading-finalists` and keep the one with
-    /// the most RANSAC inliers (`apr_train::eval::HeadingSearch`). FPFH is not searched.
+    /// headings (360°/N apart; 12 keeps every heading within 15° of one tried, 24 within
+    /// 7.5°), score each (`--heading-probe`), fully register the best `--heading-finalists` and
+    /// keep the one with the most RANSAC inliers. FPFH is not searched. docs/RESULTS.md
+    /// compares 12 and 24 (24 costs twice the descriptors and registers more far pairs).
     #[arg(long, value_name = "N")]
     pub heading_search: Option<usize>,
     /// RANSAC hypotheses of each heading's probe (with `--heading-probe ransac`).
@@ -167,7 +168,7 @@ pub enum HeadingProbeArg {
     Mutual,
 }
 
-fn parse_range(s: &str) -> Result<(f64, f64), String> {
+pub(crate) fn parse_range(s: &str) -> Result<(f64, f64), String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     let [a, b] = parts.as_slice() else {
         return Err(format!("`{s}`: expected d1,d2 (e.g. 5,50)"));

@@ -18,7 +18,7 @@ use apr_train::Encoder;
 /// Arguments of `apr features`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// The scan (any format `apr_cloud::io::read` knows, e.g. KITTI `.bin`).
+    /// The scan (any format `apr info` reads, e.g. KITTI `.bin`).
     scan: PathBuf,
     /// A checkpoint of `apr train` (any of `checkpoints/*.safetensors`).
     #[arg(long)]
@@ -29,10 +29,14 @@ pub struct Args {
     /// Output `.npy` of the voxel coordinates (default: `<out stem>.xyz.npy`).
     #[arg(long)]
     coords_out: Option<PathBuf>,
+    /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// Runs `apr features`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    super::eval::set_threads(args.threads)?;
     anyhow::ensure!(
         args.out.extension().is_some_and(|e| e == "npy"),
         "--out {} must end in .npy",

@@ -16,7 +16,7 @@ pub struct Args {
     #[arg(required = true)]
     files: Vec<PathBuf>,
     /// One JSON object per file (one per line) instead of the text blocks: `file`, `format`,
-    /// `points`, `bounds` (`min`, `max` [m], null without points), `intensity` (`[lo, hi]` or
+    /// `points`, `bounds` (`min`, `max` in metres, null without points), `intensity` (`[lo, hi]` or
     /// null), `attributes`, `non_finite`.
     #[arg(long)]
     json: bool,

@@ -38,7 +38,7 @@ pub struct Args {
     pub source: PathBuf,
     /// Target cloud.
     pub target: PathBuf,
-    /// Voxel edge [m]; the search radii and thresholds scale with it.
+    /// Voxel edge in metres; the search radii and thresholds scale with it.
     #[arg(long, default_value_t = 0.3)]
     pub voxel: f32,
     /// Hand-crafted descriptor for the correspondences (`--weights` gives learned ones instead).
@@ -56,7 +56,7 @@ pub struct Args {
     /// Write both clouds, the source aligned, coloured apart, as a binary PLY.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// RANSAC iteration cap [count] (FPFH and learned descriptors alike).
+    /// RANSAC iteration cap (FPFH and learned descriptors alike).
     #[arg(long, default_value_t = 50_000)]
     pub ransac_iterations: usize,
     /// RANSAC seed.
@@ -64,10 +64,13 @@ pub struct Args {
     pub seed: u64,
     /// Print the result as one JSON object instead of text: `descriptor`, `points`, `voxels`,
     /// `voxel_m`, `target_from_source` (4 × 4, row-major), `ransac` and `icp` (inliers,
-    /// correspondences, inlier ratio, RMSE [m], iterations, converged), `time_ms`, and with
+    /// correspondences, inlier ratio, RMSE in metres, iterations, converged), `time_ms`, and with
     /// `--gt` the `verdicts` per stage.
     #[arg(long)]
     pub json: bool,
+    /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 /// Reads a 4×4 or 3×4 row-major text matrix (whitespace or commas between numbers).
@@ -324,6 +327,7 @@ fn run_learned(
 
 /// Runs `apr register`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    super::eval::set_threads(args.threads)?;
     let FeatureKind::Fpfh = args.features;
     let source = apr_cloud::io::read(&args.source)
         .with_context(|| format!("reading {}", args.source.display()))?;

@@ -34,19 +34,21 @@ pub struct Args {
     /// Output root (created if absent). Existing frames of the same sequences are overwritten.
     #[arg(long)]
     out: PathBuf,
-    /// Number of sequences [1].
+    /// Number of sequences.
     #[arg(long, default_value_t = 1)]
     sequences: usize,
     /// Index of the first sequence (folder `NN` for KITTI, `sim-NNNN` for nuScenes).
     #[arg(long, default_value_t = 0)]
     first: usize,
-    /// Frames per sequence [1] (HDL-64E: 10 per second of driving; HDL-32E: 2 per second).
+    /// Frames per sequence (HDL-64E: 10 per second of driving; HDL-32E: 2 per second).
     #[arg(long, default_value_t = 200)]
     frames: usize,
     /// Sensor preset; also chooses the layout.
     #[arg(long, value_enum, default_value_t = Sensor::Hdl64)]
     sensor: Sensor,
-    /// A full `apr_sim::SimConfig` in TOML instead of the preset (unknown keys are errors).
+    /// A simulator config in TOML instead of the preset: any of its `[sensor]`, `[world]`,
+    /// `[trajectory]`, `[traffic]` keys, the rest at the HDL-64E preset's values (unknown
+    /// keys are errors).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Split folder of the nuScenes layout (HDL-32E only).

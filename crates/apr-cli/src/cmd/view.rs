@@ -44,13 +44,13 @@ pub struct Args {
     /// Colour scheme.
     #[arg(long, value_enum, default_value_t = Color::Cloud)]
     color: Color,
-    /// Ground size of one pixel [m].
+    /// Ground size of one pixel in metres.
     #[arg(long, default_value_t = 0.1)]
     resolution: f64,
-    /// Largest image side [pixels]; the resolution is coarsened to respect it.
+    /// Largest image side in pixels; the resolution is coarsened to respect it.
     #[arg(long, default_value_t = 4000)]
     max_pixels: u32,
-    /// Leave out points more than this above the lowest 2 % (see under trees) [m].
+    /// Leave out points more than this above the lowest 2 % (see under trees) in metres.
     #[arg(long)]
     max_height: Option<f64>,
 }
