@@ -429,10 +429,21 @@ fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
             .output()
             .unwrap()
     };
-    let out = eval("whole", &[]);
+    let out = eval("whole", &["--json"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let whole = outcome_columns(&dir.path().join("whole/results.csv"));
     assert_eq!(whole.len(), 6);
+    // `--json`: one object on stdout, the summary of report.json.
+    let summary: serde_json::Value = serde_json::from_str(&text(&out.stdout)).unwrap();
+    assert_eq!(
+        (summary["pairs"].as_u64(), summary["partial"].as_bool()),
+        (Some(6), Some(false))
+    );
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("whole/report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(summary["methods"], report["methods"]);
 
     // What a kill during the fourth pair leaves: the settings, three pairs, a torn line.
     let run = dir.path().join("killed");
@@ -521,5 +532,83 @@ fn register_prints_json_for_scripts() {
             v["ransac"]["inliers"], v["ransac"]["correspondences"]
         )),
         "{text_out}"
+    );
+}
+
+/// `apr register --gt-poses` takes the ground truth from a poses file (+ calib): the verdicts
+/// equal those of the same truth written as a matrix for `--gt`, with the frames taken from the
+/// file names or given by `--frames`.
+#[test]
+fn register_takes_the_truth_from_a_poses_file() {
+    let data = dataset().join("data");
+    let scans = data.join("sequences/00/velodyne");
+    let (a, b) = (scans.join("000010.bin"), scans.join("000014.bin"));
+    let poses = data.join("poses/00.txt");
+    let calib = data.join("sequences/00/calib.txt");
+    let cam = apr_data::kitti::read_poses(&poses).unwrap();
+    let tr = apr_data::kitti::read_calib_tr(&calib).unwrap();
+    let lidar = apr_data::kitti::lidar_poses(&cam, &tr);
+    let truth = (lidar[14].inverse() * lidar[10]).to_homogeneous();
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.txt");
+    let rows: Vec<String> = (0..4)
+        .map(|r| {
+            (0..4)
+                .map(|c| format!("{:.17e}", truth[(r, c)]))
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .collect();
+    std::fs::write(&gt, rows.join("\n")).unwrap();
+    let verdicts = |extra: &[&std::ffi::OsStr]| {
+        let o = apr()
+            .arg("register")
+            .arg(&a)
+            .arg(&b)
+            .arg("--json")
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        let v: serde_json::Value = serde_json::from_str(&text(&o.stdout)).unwrap();
+        v["verdicts"].clone()
+    };
+    let by_matrix = verdicts(&["--gt".as_ref(), gt.as_os_str()]);
+    let by_poses = verdicts(&[
+        "--gt-poses".as_ref(),
+        poses.as_os_str(),
+        "--calib".as_ref(),
+        calib.as_os_str(),
+    ]);
+    let by_frames = verdicts(&[
+        "--gt-poses".as_ref(),
+        poses.as_os_str(),
+        "--calib".as_ref(),
+        calib.as_os_str(),
+        "--frames".as_ref(),
+        "10,14".as_ref(),
+    ]);
+    let close = |x: &serde_json::Value, y: &serde_json::Value| {
+        for k in ["rre_deg", "rte_m"] {
+            let (p, q) = (x[0][k].as_f64().unwrap(), y[0][k].as_f64().unwrap());
+            assert!((p - q).abs() < 1e-9, "{k}: {p} vs {q}");
+        }
+    };
+    close(&by_matrix, &by_poses);
+    close(&by_matrix, &by_frames);
+    let o = apr()
+        .arg("register")
+        .arg(&a)
+        .arg(&b)
+        .arg("--gt-poses")
+        .arg(&poses)
+        .args(["--frames", "10,999"])
+        .output()
+        .unwrap();
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("frame 999 has no pose") && err.contains("00.txt"),
+        "{err}"
     );
 }

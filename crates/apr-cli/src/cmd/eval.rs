@@ -120,6 +120,12 @@ pub struct Args {
     /// `records.jsonl` are not evaluated again. The other options must be the same.
     #[arg(long)]
     pub resume: bool,
+    /// Print the summary as one JSON object on stdout instead of the tables: `pairs`,
+    /// `pairs_done`, `partial`, `out` and `methods` (per method the registration recall per
+    /// criterion and per distance bin, mean errors, failures and median stage times, as in
+    /// `report.json`, which also holds every pair's record).
+    #[arg(long)]
+    pub json: bool,
     /// Folder of run directories (for `--run NAME`).
     #[arg(long, default_value = "runs")]
     pub runs_dir: PathBuf,
@@ -891,8 +897,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
     ];
     let written = write_outputs(&report, &out, source, "Registration evaluation", &preamble)?;
-    print_tables(&report);
-    println!(
+    if args.json {
+        let summary = serde_json::json!({
+            "pairs": report.num_pairs_listed,
+            "pairs_done": report.num_pairs_done(),
+            "partial": report.is_partial(),
+            "out": out,
+            "methods": report.methods,
+        });
+        println!("{summary}");
+    } else {
+        print_tables(&report);
+    }
+    eprintln!(
         "\nevaluated in {:.0} s; wrote {}, {}, {}, {} and {} bird's-eye views under {}",
         started.elapsed().as_secs_f64(),
         written.report_md.display(),

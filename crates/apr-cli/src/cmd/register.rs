@@ -51,8 +51,20 @@ pub struct Args {
     #[arg(long)]
     pub icp: bool,
     /// Ground truth: a 4×4 (or 3×4) text matrix with p_target = T · p_source.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "gt_poses")]
     pub gt: Option<PathBuf>,
+    /// Ground truth from a KITTI-style poses file (one 3×4 pose per line, frame i on line i):
+    /// T = P_target⁻¹ · P_source. The frames are the scans' numeric file names (000040.bin)
+    /// unless `--frames` gives them.
+    #[arg(long, value_name = "POSES")]
+    pub gt_poses: Option<PathBuf>,
+    /// With `--gt-poses`: the KITTI `calib.txt` whose `Tr` turns camera poses (KITTI odometry,
+    /// SemanticKITTI) into LiDAR poses; without it the poses are taken as LiDAR poses.
+    #[arg(long, requires = "gt_poses")]
+    pub calib: Option<PathBuf>,
+    /// With `--gt-poses`: the source's and the target's frame numbers, `I,J`.
+    #[arg(long, value_name = "I,J", requires = "gt_poses", value_parser = parse_frames)]
+    pub frames: Option<(usize, usize)>,
     /// Write both clouds, the source aligned, coloured apart, as a binary PLY.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -71,6 +83,44 @@ pub struct Args {
     /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
     #[arg(long)]
     pub threads: Option<usize>,
+}
+
+fn parse_frames(s: &str) -> Result<(usize, usize), String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    match parts.as_slice() {
+        [a, b] => match (a.parse(), b.parse()) {
+            (Ok(i), Ok(j)) => Ok((i, j)),
+            _ => Err(format!("`{s}`: expected two frame numbers I,J")),
+        },
+        _ => Err(format!("`{s}`: expected two frame numbers I,J")),
+    }
+}
+
+/// The ground truth of `--gt-poses` (module docs of the flag): `P_target⁻¹ · P_source` in
+/// LiDAR coordinates.
+fn truth_from_poses(args: &Args, poses_path: &Path) -> anyhow::Result<Pose> {
+    let mut poses = apr_data::kitti::read_poses(poses_path)?;
+    if let Some(c) = &args.calib {
+        let tr = apr_data::kitti::read_calib_tr(c)?;
+        poses = apr_data::kitti::lidar_poses(&poses, &tr);
+    }
+    let (i, j) = match args.frames {
+        Some(f) => f,
+        None => (
+            super::view::frame_index(&args.source)?,
+            super::view::frame_index(&args.target)?,
+        ),
+    };
+    let get = |k: usize| {
+        poses.get(k).copied().with_context(|| {
+            format!(
+                "frame {k} has no pose: {} holds {} lines",
+                poses_path.display(),
+                poses.len()
+            )
+        })
+    };
+    Ok(get(j)?.inverse() * get(i)?)
 }
 
 /// Reads a 4×4 or 3×4 row-major text matrix (whitespace or commas between numbers).
@@ -333,7 +383,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("reading {}", args.source.display()))?;
     let target = apr_cloud::io::read(&args.target)
         .with_context(|| format!("reading {}", args.target.display()))?;
-    let truth = args.gt.as_deref().map(read_matrix).transpose()?;
+    let truth = match (&args.gt, &args.gt_poses) {
+        (Some(m), _) => Some(read_matrix(m)?),
+        (None, Some(p)) => Some(truth_from_poses(&args, p)?),
+        (None, None) => None,
+    };
     if let Some(w) = &args.weights {
         return run_learned(&args, w, &source, &target, truth);
     }

@@ -55,12 +55,12 @@ pub struct Args {
     max_height: Option<f64>,
 }
 
-fn frame_index(path: &Path) -> anyhow::Result<usize> {
+pub(crate) fn frame_index(path: &Path) -> anyhow::Result<usize> {
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
     let stem = name.split('.').next().unwrap_or("");
     stem.parse().with_context(|| {
         format!(
-            "{}: --poses needs files named by frame number (e.g. 000040.bin)",
+            "{}: a poses file needs scans named by frame number (e.g. 000040.bin)",
             path.display()
         )
     })
