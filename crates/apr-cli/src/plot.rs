@@ -161,6 +161,57 @@ impl Canvas {
     }
 }
 
+/// Splits `line` at spaces into pieces at most `width` pixels wide at font `scale` (a word
+/// longer than that stays whole).
+pub fn wrap(line: &str, width: i64, scale: i64) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut cur = String::new();
+    for word in line.split(' ') {
+        let next = if cur.is_empty() {
+            word.to_string()
+        } else {
+            format!("{cur} {word}")
+        };
+        if Canvas::text_width(&next, scale) > width && !cur.is_empty() {
+            out.push(std::mem::take(&mut cur));
+            cur = word.to_string();
+        } else {
+            cur = next;
+        }
+    }
+    if !cur.is_empty() || out.is_empty() {
+        out.push(cur);
+    }
+    out
+}
+
+/// A bird's-eye view with its captions (top left, wrapped to the image width at a readable
+/// size) and its scale bar labelled (`apr_sim::bev` draws a 10 m bar in the lower left corner).
+pub fn annotate_bev(img: &apr_sim::bev::BevImage, lines: &[String]) -> Canvas {
+    let mut cv = Canvas::from_rgb(img.width, img.height, img.rgb.clone());
+    let scale = 2;
+    let width = img.width as i64 - 24;
+    let mut y = 8;
+    for line in lines.iter().flat_map(|l| wrap(l, width, scale)) {
+        cv.label(8, y, &line, scale, [240, 240, 240], [12, 12, 16]);
+        y += Canvas::text_height(scale) + 6 * scale;
+    }
+    let bar = (10.0 / img.resolution).round() as i64;
+    let label_y = img.height as i64 - 12 - 6 - Canvas::text_height(scale);
+    cv.text(10, label_y, "10 m", scale, [240, 240, 240]);
+    if bar < Canvas::text_width("10 m", scale) {
+        // A bar shorter than its label: the label says what it is.
+        cv.text(
+            10 + Canvas::text_width("10 m ", scale),
+            label_y,
+            "(bar)",
+            scale,
+            [240, 240, 240],
+        );
+    }
+    cv
+}
+
 /// One line of a chart: points `(x, y)`, `None` y values leave a gap.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Series {
@@ -185,7 +236,7 @@ pub struct LineChart {
     pub x_range: (f64, f64),
     /// Y range.
     pub y_range: (f64, f64),
-    /// Labelled x ticks: position and text.
+    /// Labelled x ticks: position and text (`\n` starts a second line under the first).
     pub x_ticks: Vec<(f64, String)>,
     /// Labelled y ticks.
     pub y_ticks: Vec<f64>,
@@ -203,11 +254,17 @@ impl LineChart {
         let mut cv = Canvas::new(width, height, WHITE);
         let s = 2; // font scale
         let th = Canvas::text_height(s);
+        let tick_lines = self
+            .x_ticks
+            .iter()
+            .map(|(_, t)| t.lines().count().max(1) as i64)
+            .max()
+            .unwrap_or(1);
         let (left, right, top, bottom) = (
             16 + th + 16 + Canvas::text_width("100", s) + 10,
             24,
             20 + th + 16,
-            16 + th + 12 + th + 14,
+            16 + th + 12 + tick_lines * (th + 6) - 6 + 14,
         );
         let (x0, y0) = (left, height as i64 - bottom);
         let (x1, y1) = (width as i64 - right, top);
@@ -231,7 +288,10 @@ impl LineChart {
             let xp = px(*x).round() as i64;
             cv.line((xp, y0), (xp, y1), 1, GRID);
             cv.line((xp, y0), (xp, y0 + 5), 2, INK);
-            cv.text(xp - Canvas::text_width(t, s) / 2, y0 + 10, t, s, INK);
+            for (k, line) in t.lines().enumerate() {
+                let y = y0 + 10 + k as i64 * (th + 6);
+                cv.text(xp - Canvas::text_width(line, s) / 2, y, line, s, INK);
+            }
         }
         // Axes.
         cv.line((x0, y0), (x1, y0), 2, INK);
@@ -290,7 +350,15 @@ impl LineChart {
             WHITE,
         );
         for series in &self.series {
+            // The swatch is what the plot draws: the line and its square marker.
             cv.line((lx, ly + th / 2), (lx + 24, ly + th / 2), 3, series.color);
+            cv.fill_rect(
+                lx + 8,
+                ly + th / 2 - 4,
+                lx + 16,
+                ly + th / 2 + 4,
+                series.color,
+            );
             cv.text(lx + 32, ly, &series.name, s, INK);
             ly += th + 8;
         }
@@ -328,6 +396,17 @@ mod tests {
     }
 
     #[test]
+    fn captions_wrap_at_the_width_and_keep_long_words() {
+        let w = Canvas::text_width("aaa bbb", 2);
+        assert_eq!(wrap("aaa bbb ccc", w, 2), ["aaa bbb", "ccc"]);
+        assert_eq!(
+            wrap("averyveryverylongword x", 10, 2),
+            ["averyveryverylongword", "x"]
+        );
+        assert_eq!(wrap("", 10, 2), [""]);
+    }
+
+    #[test]
     fn chart_draws_each_series_in_its_colour() {
         let chart = LineChart {
             title: "RR vs distance".into(),
@@ -352,10 +431,12 @@ mod tests {
         };
         let c = chart.render(600, 400);
         let count = |col: Rgb| c.rgb.chunks(3).filter(|p| *p == col).count();
-        // A: a 3 px line across the plot; B: two 9 × 9 markers and its legend swatch only,
-        // the missing middle value leaves a gap.
+        // A: a 3 px line across the plot; B: two 9 × 9 markers and its legend swatch only
+        // (a 3 × 25 line under a 9 × 9 marker, 27 pixels shared), the missing middle value
+        // leaves a gap.
         assert!(count([200, 0, 0]) > 1000, "{}", count([200, 0, 0]));
         let b = count([0, 0, 200]);
-        assert!((2 * 81..2 * 81 + 3 * 25 + 10).contains(&b), "{b}");
+        let swatch = 3 * 25 + 81 - 27;
+        assert!((2 * 81 + swatch..2 * 81 + swatch + 10).contains(&b), "{b}");
     }
 }

@@ -36,8 +36,9 @@ pub struct BevOptions {
     pub margin: f64,
     /// Draw a cross at the origin of every pose.
     pub mark_poses: bool,
-    /// Points higher than this above the lowest 2 % are left out, e.g. to see under tree
-    /// crowns \[m\]; `None` keeps all.
+    /// Points higher than this above the lowest 2 % of their own cloud are left out, e.g. to
+    /// see under tree crowns \[m\]; `None` keeps all. Each cloud has its own floor, so a cloud
+    /// placed lower or tilted (a wrong registration) does not cut another one away.
     pub max_height: Option<f64>,
 }
 
@@ -68,7 +69,12 @@ pub struct BevImage {
     pub rgb: Vec<u8>,
 }
 
-/// The per-cloud palette (Tableau 10).
+/// Names of the [`PALETTE`] colours, in order, for legends.
+pub const PALETTE_NAMES: [&str; 10] = [
+    "blue", "orange", "green", "red", "purple", "brown", "pink", "grey", "olive", "cyan",
+];
+
+/// One colour per cloud, in order (matplotlib's tab10).
 pub const PALETTE: [[u8; 3]; 10] = [
     [31, 119, 180],
     [255, 127, 14],
@@ -135,7 +141,20 @@ pub fn render(clouds: &[(&PointCloud, Pose)], opts: &BevOptions) -> Result<BevIm
     let mut zs: Vec<f64> = world.iter().flatten().map(|p| p[2]).collect();
     zs.sort_by(f64::total_cmp);
     let (z_lo, z_hi) = (percentile(&zs, 0.02), percentile(&zs, 0.98));
-    let z_cut = opts.max_height.map(|h| z_lo + h);
+    let z_cuts: Vec<Option<f64>> = world
+        .iter()
+        .map(|pts| {
+            opts.max_height.map(|h| {
+                let mut z: Vec<f64> = pts.iter().map(|p| p[2]).collect();
+                z.sort_by(f64::total_cmp);
+                if z.is_empty() {
+                    f64::INFINITY
+                } else {
+                    percentile(&z, 0.02) + h
+                }
+            })
+        })
+        .collect();
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     let mut extend = |x: f64, y: f64| {
         lo = [lo[0].min(x), lo[1].min(y)];
@@ -170,6 +189,7 @@ pub fn render(clouds: &[(&PointCloud, Pose)], opts: &BevOptions) -> Result<BevIm
     };
     for (k, pts) in world.iter().enumerate() {
         let base = PALETTE[k % PALETTE.len()].map(f64::from);
+        let z_cut = z_cuts[k];
         for p in pts {
             if z_cut.is_some_and(|zc| p[2] > zc) {
                 continue;
@@ -299,5 +319,41 @@ mod tests {
             ..BevOptions::default()
         };
         assert!(render(&[(&c, Pose::identity())], &bad).is_err());
+    }
+
+    /// The height cut is per cloud: a cloud placed 20 m lower (a wrong registration) does not
+    /// remove the other one, and each cloud's own tree crown above the cut is still left out.
+    #[test]
+    fn the_height_cut_keeps_every_cloud() {
+        let ground = |z: f32, x: f32| {
+            let mut p: Vec<[f32; 3]> = (0..50).map(|i| [x + 0.1 * i as f32, 0.0, z]).collect();
+            p.push([x, 0.0, z + 10.0]); // a crown 10 m up
+            PointCloud::new(p)
+        };
+        let (a, b) = (ground(0.0, 0.0), ground(-20.0, 10.0));
+        let opts = BevOptions {
+            resolution: 0.5,
+            margin: 1.0,
+            mark_poses: false,
+            max_height: Some(4.0),
+            ..BevOptions::default()
+        };
+        let img = render(&[(&a, Pose::identity()), (&b, Pose::identity())], &opts).unwrap();
+        let row = 2; // y = 0
+        let a_px = img.pixel(4, row);
+        let b_px = img.pixel(24, row);
+        assert!(a_px[2] > 100, "cloud 0 was cut away: {a_px:?}");
+        assert!(b_px[0] > 150, "cloud 1 was cut away: {b_px:?}");
+        // Without the cut the crowns (one point each, on a ground pixel) change nothing visible,
+        // so check the count another way: a crown alone is left out.
+        let crown = PointCloud::new(
+            vec![[0.0, 0.0, 0.0]; 60]
+                .into_iter()
+                .chain([[5.0, 0.0, 10.0]])
+                .collect(),
+        );
+        let img = render(&[(&crown, Pose::identity())], &opts).unwrap();
+        let x = ((5.0 + 1.0) / img.resolution).floor() as u32;
+        assert!(img.pixel(x, row)[2] < 30, "the crown above 4 m was drawn");
     }
 }

@@ -417,11 +417,24 @@ pub fn rr_chart(report: &EvalReport) -> LineChart {
         y_label: "RR (%)".to_string(),
         x_range: (0.0, max_d),
         y_range: (-4.0, 104.0),
+        // Each bin with its number of pairs (the same for every method: failures count).
         x_ticks: report
             .config
             .bins
             .iter()
-            .map(|b| (0.5 * (b[0] + b[1]), format!("[{}, {}]", b[0], b[1])))
+            .enumerate()
+            .map(|(i, b)| {
+                let n = report
+                    .methods
+                    .iter()
+                    .filter_map(|m| m.bins.get(i).map(|bs| bs.num_pairs))
+                    .max()
+                    .unwrap_or(0);
+                (
+                    0.5 * (b[0] + b[1]),
+                    format!("[{}, {}]\nn = {n}", b[0], b[1]),
+                )
+            })
             .collect(),
         y_ticks: vec![0.0, 20.0, 40.0, 60.0, 80.0, 100.0],
         series: report
@@ -491,25 +504,13 @@ fn bev_png(
         ..Default::default()
     };
     let img = apr_sim::bev::render(&[(&tgt, Pose::identity()), (&src, est)], &opts)?;
-    use crate::plot::Canvas;
-    let mut cv = Canvas::from_rgb(img.width, img.height, img.rgb);
     let mut lines = caption.to_vec();
-    lines.push("target blue, source under the estimate orange".to_string());
-    let widest = lines
-        .iter()
-        .map(|l| Canvas::text_width(l, 2))
-        .max()
-        .unwrap_or(0);
-    let scale = if widest + 24 <= img.width as i64 {
-        2
-    } else {
-        1
-    };
-    let mut y = 8;
-    for line in &lines {
-        cv.label(8, y, line, scale, [240, 240, 240], [12, 12, 16]);
-        y += Canvas::text_height(scale) + 6 * scale;
-    }
+    lines.push(
+        "target blue, source under the estimate orange; + the two sensors (points above 4 m \
+         left out)"
+            .to_string(),
+    );
+    let cv = crate::plot::annotate_bev(&img, &lines);
     cv.encode_png()
 }
 

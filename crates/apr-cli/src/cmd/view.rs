@@ -124,7 +124,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let refs: Vec<(&apr_cloud::PointCloud, Pose)> = clouds.iter().map(|(c, p)| (c, *p)).collect();
     let image = render(&refs, &opts)?;
-    let png = image.encode_png()?;
+    let mut legend: Vec<String> = match opts.color {
+        ColorMode::PerCloud => args
+            .files
+            .iter()
+            .enumerate()
+            .map(|(k, f)| {
+                let name = apr_sim::bev::PALETTE_NAMES[k % apr_sim::bev::PALETTE_NAMES.len()];
+                format!("{name}: {}", f.display())
+            })
+            .collect(),
+        ColorMode::Height => vec!["colour by height: blue low, red high".to_string()],
+    };
+    if opts.mark_poses {
+        legend.push("+ each scan's sensor position".to_string());
+    }
+    let png = crate::plot::annotate_bev(&image, &legend).encode_png()?;
     apr_cloud::io::write_atomic(&args.out, &png)?;
     println!(
         "wrote {} ({} × {} pixels, {} cloud(s), {} points)",
