@@ -146,7 +146,7 @@ pub struct Args {
     /// headings (360°/N apart; 12 keeps every heading within 15° of one tried, 24 within
     /// 7.5°), score each (`--heading-probe`), fully register the best `--heading-finalists` and
     /// keep the one with the most RANSAC inliers. FPFH is not searched. docs/RESULTS.md
-    /// compares 12 and 24 (24 costs twice the descriptors and registers more far pairs).
+    /// compares 12 and 24 (24 costs twice the descriptors; neither wins everywhere).
     #[arg(long, value_name = "N")]
     pub heading_search: Option<usize>,
     /// RANSAC hypotheses of each heading's probe (with `--heading-probe ransac`).
