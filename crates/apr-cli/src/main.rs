@@ -2,8 +2,17 @@
 //!
 //! One module per subcommand under `cmd/`; each exposes an `Args` struct (clap derive) and a
 //! `run(args) -> anyhow::Result<()>`. Errors print as one line (`error: <context>: <cause>`)
-//! and exit with status 1; a long job stopped by an interrupt (`apr train`: SIGINT, SIGTERM or
-//! SIGHUP; `stop.rs`) exits with status 130 after its checkpoint; `RUST_LOG` controls the `tracing` output on stderr.
+//! and exit with status 1; a long job stopped by an interrupt (`apr train`, `apr eval`,
+//! `apr demo`: SIGINT, SIGTERM or SIGHUP; `stop.rs`) exits with status 130 after its checkpoint
+//! or its partial report; `RUST_LOG` controls the `tracing` output on stderr.
+//!
+//! # One dialect
+//! The same flag means the same thing in every command: `--dataset` (alias `--root`) is a
+//! dataset root; `--range d1,d2` a distance range in metres; `--threads` the worker threads of
+//! every command that works in parallel; `--json` machine-readable output on stdout (`info`,
+//! `register`, `eval`); `--out` is where the command's result goes: a file when it writes one
+//! (`distill`, `aggregate`, `features`, `register`, `view`), a folder when it writes several
+//! (`synth`, `eval`, `demo`); `apr train` writes one folder per run under `--runs-dir`.
 //!
 //! # Evaluation
 //! ```text

@@ -196,6 +196,61 @@ fn interrupted_and_killed_runs_resume_to_the_uninterrupted_curve() {
         }
     };
 
+    // `apr eval` stopped by SIGINT after a pair: exit 130, a report marked partial, and
+    // `--resume` finishes it. The shipped FCGF encoder with a 12-heading search takes about a
+    // second per pair here, so the signal lands mid-list.
+    let encoder = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fcgf-synth.safetensors");
+    assert!(encoder.is_file(), "{} is committed", encoder.display());
+    let list = dir.path().join("pairs10.csv");
+    let rows: String = (0..10)
+        .map(|k| format!("00,{},{}\n", 2 + 6 * k, 5 + 6 * k))
+        .collect();
+    std::fs::write(&list, format!("sequence,t0,t1\n{rows}")).unwrap();
+    let eval_out = dir.path().join("eval-int");
+    let eval = || {
+        let mut c = apr();
+        c.arg("eval")
+            .arg("--weights")
+            .arg(format!("FCGF={}", encoder.display()))
+            .args(["--no-fpfh", "--heading-search", "12", "--pairs"])
+            .arg(&list)
+            .arg("--dataset")
+            .arg(&data)
+            .arg("--out")
+            .arg(&eval_out);
+        c
+    };
+    let mut child = eval().stderr(Stdio::piped()).spawn().unwrap();
+    let log = eval_out.join("records.jsonl");
+    let start = Instant::now();
+    while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no pair finished"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    signal(&child, "INT");
+    let out = child.wait_with_output().unwrap();
+    let err = text(&out.stderr);
+    let done = std::fs::read_to_string(&log).unwrap().lines().count() - 1;
+    assert!(
+        done < 10,
+        "the evaluation ended before the interrupt: {err}"
+    );
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains("--resume"), "{err}");
+    let md = std::fs::read_to_string(eval_out.join("report.md")).unwrap();
+    assert!(
+        md.contains(&format!("Partial: {done} of the 10 pairs")),
+        "{md}"
+    );
+    let out = eval().arg("--resume").output().unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let md = std::fs::read_to_string(eval_out.join("report.md")).unwrap();
+    assert!(!md.contains("Partial"), "{md}");
+    assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 11);
+
     // SIGINT: the step finishes, a checkpoint is written, the resume command printed, exit 130.
     let mut child = train(&config(dir.path(), "int", &data), &runs)
         .stderr(Stdio::piped())
