@@ -210,3 +210,23 @@ fn every_command_has_examples_and_threads_where_it_works_in_parallel() {
         );
     }
 }
+
+/// Two 3-point clouds are no registration problem: `apr register` says so (exit 1) instead of
+/// printing a confident transform.
+#[test]
+fn register_refuses_to_invent_a_pose() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.bin");
+    let b = dir.path().join("b.bin");
+    let tri = |dx: f32| PointCloud::new(vec![[dx, 0.0, 0.0], [dx + 1.0, 0.0, 0.0], [dx, 1.0, 0.0]]);
+    io::write(&a, &tri(0.0)).unwrap();
+    io::write(&b, &tri(5.0)).unwrap();
+    let out = apr(&[Path::new("register"), &a, &b]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{}{err}", text(&out.stdout));
+    assert!(
+        err.contains("support no pose") || err.contains("no hypothesis"),
+        "{err}"
+    );
+    assert!(!text(&out.stdout).contains("target_from_source"));
+}

@@ -523,7 +523,8 @@ fn check_correspondences(
 /// semantics in the module docs).
 ///
 /// Errors: an invalid config, fewer correspondences than `ransac_n`, an index out of range,
-/// non-finite points, or [`Error::NoValidHypothesis`] when no hypothesis passed the checkers.
+/// non-finite points, [`Error::NoValidHypothesis`] when no hypothesis passed the checkers, or
+/// [`Error::Unsupported`] when the best one has fewer inliers than a minimal sample.
 pub fn ransac_from_correspondences(
     source: &[[f32; 3]],
     target: &[[f32; 3]],
@@ -657,6 +658,15 @@ pub fn ransac_from_correspondences(
         }
     }
     let num_inliers = eval.0.len();
+    if num_inliers < cfg.ransac_n {
+        // Not even a minimal sample agrees with the estimate: it is not supported by the data
+        // (two 3-point clouds used to come back "converged" with one inlier).
+        return Err(Error::Unsupported {
+            num_inliers,
+            need: cfg.ransac_n,
+            num_iterations,
+        });
+    }
     Ok(Registration {
         target_from_source: pose,
         num_correspondences: correspondences.len(),

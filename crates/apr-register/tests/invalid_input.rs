@@ -220,3 +220,40 @@ fn features_and_fits_reject_bad_inputs() {
     ));
     assert!(SuccessCriterion::custom(-1.0, 1.0).is_err());
 }
+
+/// Correspondences that support no rigid motion give an error, never a pose reported as
+/// converged with fewer inliers than the minimal sample it was fitted to: a 20 m triangle
+/// matched to a copy shrunk by 8 % passes the EdgeLength checker (ratio 0.92 ≥ 0.9) with the
+/// distance checker off, but no rigid fit brings more than one vertex within 0.3 m.
+#[test]
+fn an_estimate_below_the_minimal_sample_is_an_error() {
+    let p = vec![[0.0f32, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 20.0, 0.0]];
+    let q: Vec<[f32; 3]> = p
+        .iter()
+        .map(|a| [0.92 * a[0] + 5.0, 0.92 * a[1], a[2]])
+        .collect();
+    let c = [(0, 0), (1, 1), (2, 2)]
+        .map(|(s, t)| Correspondence {
+            source: s,
+            target: t,
+        })
+        .to_vec();
+    let cfg = RansacConfig {
+        max_iterations: 1000,
+        max_correspondence_distance: 0.3,
+        distance_threshold: None,
+        ..RansacConfig::fpfh_baseline()
+    };
+    match ransac_from_correspondences(&p, &q, &c, &cfg) {
+        Err(Error::Unsupported {
+            num_inliers,
+            need: 3,
+            ..
+        }) => assert!(num_inliers < 3),
+        other => panic!("expected Unsupported, got {other:?}"),
+    }
+    // The same triangle unshrunk registers (the check is not a blanket refusal).
+    let exact: Vec<[f32; 3]> = p.iter().map(|a| [a[0] + 5.0, a[1], a[2]]).collect();
+    let r = ransac_from_correspondences(&p, &exact, &c, &cfg).unwrap();
+    assert_eq!(r.num_inliers, 3);
+}
