@@ -1,11 +1,109 @@
 //! Repository policy, checked by `cargo xtask tidy` and by this crate's tests (so `cargo test`
 //! enforces it): every Rust file opens with a `//!` doc, library crates never print to stdout or
-//! stderr, no placeholder macros outside tests, and every crate folder is named in
-//! `docs/ARCHITECTURE.md`.
+//! stderr, no placeholder macros outside tests, every crate folder is named in
+//! `docs/ARCHITECTURE.md`, and the layering holds: every normal dependency between workspace
+//! crates that `cargo metadata` reports is one of [`ALLOWED_EDGES`] (the code map of
+//! `docs/ARCHITECTURE.md` draws exactly these), and no crate of [`CANDLE_FREE`] depends on
+//! candle.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+
+/// The normal (non-dev) dependencies between workspace crates that the design allows, as
+/// `(dependent, dependency)`. `docs/ARCHITECTURE.md`'s code map lists the same edges.
+pub const ALLOWED_EDGES: &[(&str, &str)] = &[
+    ("apr-register", "apr-cloud"),
+    ("apr-sim", "apr-cloud"),
+    ("apr-aggregate", "apr-cloud"),
+    ("apr-data", "apr-cloud"),
+    ("apr-data", "apr-aggregate"),
+    ("apr-data", "apr-register"),
+    ("apr-backbone", "apr-sparse"),
+    ("apr-decoder", "apr-cloud"),
+    ("apr-decoder", "apr-sparse"),
+    ("apr-decoder", "apr-backbone"),
+    ("apr-train", "apr-cloud"),
+    ("apr-train", "apr-register"),
+    ("apr-train", "apr-aggregate"),
+    ("apr-train", "apr-data"),
+    ("apr-train", "apr-sparse"),
+    ("apr-train", "apr-backbone"),
+    ("apr-train", "apr-decoder"),
+    ("apr-cli", "apr-cloud"),
+    ("apr-cli", "apr-register"),
+    ("apr-cli", "apr-sim"),
+    ("apr-cli", "apr-aggregate"),
+    ("apr-cli", "apr-data"),
+    ("apr-cli", "apr-sparse"),
+    ("apr-cli", "apr-backbone"),
+    ("apr-cli", "apr-train"),
+    ("xtask", "apr-cloud"),
+    ("xtask", "apr-data"),
+];
+
+/// The geometry, registration, simulator, data and aggregation crates: never candle.
+pub const CANDLE_FREE: &[&str] = &[
+    "apr-cloud",
+    "apr-register",
+    "apr-sim",
+    "apr-data",
+    "apr-aggregate",
+];
+
+/// Violations of the layering in `metadata` (the JSON of `cargo metadata --no-deps`).
+pub fn layering_problems(metadata: &serde_json::Value) -> Vec<String> {
+    let mut problems = Vec::new();
+    let packages = metadata["packages"].as_array().cloned().unwrap_or_default();
+    let members: Vec<String> = packages
+        .iter()
+        .filter_map(|p| p["name"].as_str().map(String::from))
+        .collect();
+    for p in &packages {
+        let name = p["name"].as_str().unwrap_or("?");
+        for d in p["dependencies"].as_array().into_iter().flatten() {
+            let dep = d["name"].as_str().unwrap_or("?");
+            let normal = d["kind"].is_null();
+            if !normal {
+                continue;
+            }
+            if members.iter().any(|m| m == dep) && !ALLOWED_EDGES.contains(&(name, dep)) {
+                problems.push(format!(
+                    "layering: {name} depends on {dep}, an edge not in tidy::ALLOWED_EDGES (and \
+                     not drawn in docs/ARCHITECTURE.md)"
+                ));
+            }
+            if CANDLE_FREE.contains(&name) && dep.starts_with("candle") {
+                problems.push(format!(
+                    "layering: {name} depends on {dep}; the geometry crates stay free of candle"
+                ));
+            }
+        }
+    }
+    problems
+}
+
+fn cargo_metadata(root: &Path) -> anyhow::Result<serde_json::Value> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_string());
+    let out = std::process::Command::new(cargo)
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--no-deps",
+            "--offline",
+        ])
+        .current_dir(root)
+        .output()
+        .context("running cargo metadata")?;
+    if !out.status.success() {
+        bail!(
+            "cargo metadata failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    serde_json::from_slice(&out.stdout).context("parsing cargo metadata")
+}
 
 /// Runs every check and fails with the list of violations.
 pub fn run(root: &Path) -> anyhow::Result<()> {
@@ -100,6 +198,9 @@ pub fn check(root: &Path) -> anyhow::Result<Vec<String>> {
             }
         }
     }
+    if root.join("Cargo.toml").is_file() && root.join("Cargo.lock").is_file() {
+        problems.extend(layering_problems(&cargo_metadata(root)?));
+    }
     problems.sort();
     Ok(problems)
 }
@@ -114,6 +215,23 @@ mod tests {
             "tidy problems:\n{}",
             problems.join("\n")
         );
+    }
+
+    #[test]
+    fn layering_catches_an_upward_edge_and_candle_in_a_geometry_crate() {
+        let meta = serde_json::json!({ "packages": [
+            { "name": "apr-cloud", "dependencies": [
+                { "name": "apr-train", "kind": null },
+                { "name": "candle-core", "kind": null },
+                { "name": "apr-sim", "kind": "dev" },
+            ]},
+            { "name": "apr-train", "dependencies": [ { "name": "apr-cloud", "kind": null } ] },
+            { "name": "apr-sim", "dependencies": [] },
+        ]});
+        let p = super::layering_problems(&meta);
+        assert_eq!(p.len(), 2, "{p:?}");
+        assert!(p[0].contains("apr-cloud depends on apr-train"), "{p:?}");
+        assert!(p[1].contains("candle-core"), "{p:?}");
     }
 
     #[test]

@@ -220,7 +220,7 @@ fn interrupted_and_killed_runs_resume_to_the_uninterrupted_curve() {
             .arg(&eval_out);
         c
     };
-    let mut child = eval().stderr(Stdio::piped()).spawn().unwrap();
+    let child = eval().stderr(Stdio::piped()).spawn().unwrap();
     let log = eval_out.join("records.jsonl");
     let start = Instant::now();
     while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 2 {
