@@ -41,22 +41,22 @@ pub struct Args {
     /// Keep pairs whose overlap is at most this ratio.
     #[arg(long, default_value_t = 0.3)]
     max_overlap: f64,
-    /// Upper ends of the passes' distance ranges [m]; pass k starts at frame 5·d2_k.
+    /// Upper ends of the passes' distance ranges (m); pass k starts at frame 5·d2_k.
     #[arg(long, value_delimiter = ',', default_value = "30,40,50")]
     max_dists: Vec<f64>,
-    /// Lower end of every pass's range [m].
+    /// Lower end of every pass's range (m).
     #[arg(long, default_value_t = 5.0)]
     min_dist: f64,
-    /// t0 step after an accepted candidate [frames].
+    /// t0 step after an accepted candidate (frames).
     #[arg(long, default_value_t = 11)]
     stride: usize,
     /// Seed of the distance draws (ChaCha8; not numpy's stream).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Overlap voxel size [m].
+    /// Overlap voxel size (m).
     #[arg(long, default_value_t = 0.3)]
     overlap_voxel: f32,
-    /// Overlap radius [m].
+    /// Overlap radius (m).
     #[arg(long, default_value_t = 0.3)]
     overlap_radius: f32,
     /// Overlap direction.

@@ -81,7 +81,7 @@ enum Command {
         after_help = "Examples:\n  apr convert-nuscenes --nuscenes-root /data/nuscenes --tables v1.0-test --split test --out /data/nuscenes-kitti"
     )]
     ConvertNuscenes(cmd::convert_nuscenes::Args),
-    /// Train FCGF or FCGF+APR from an experiment config (runs/<name>/), or resume a run.
+    /// Train FCGF or FCGF+APR from an experiment config (`runs/<name>/`), or resume a run.
     #[command(after_help = "Examples:\n  apr train --config configs/fcgf-synth.toml
   apr train --resume fcgf-synth                  # after Ctrl-C, a kill or a crash
   apr train --config my.toml --runs-dir /scratch/runs --log-every 50 2> train.log")]

@@ -67,7 +67,7 @@ pub const MODELS: [(&str, &str, &str); 3] = [
         "configs/fcgf-apr-s-synth.toml",
     ),
 ];
-/// The distance bins [m].
+/// The distance bins \[m\].
 pub const BINS: [[f64; 2]; 5] = [
     [5.0, 10.0],
     [10.0, 20.0],

@@ -7,7 +7,7 @@
 //! The scan is voxelized with the checkpoint's `data.voxel_size` (and `data.max_range`) as in
 //! training. Writes `--out` (`.npy`, `float32` `[N, C]`, one descriptor per voxel) and the
 //! voxels' coordinates next to it (`<out stem>.xyz.npy`, `float32` `[N, 3]`: the
-//! representative raw point of each voxel in the scan's frame [m], row-aligned with the
+//! representative raw point of each voxel in the scan's frame \[m\], row-aligned with the
 //! descriptors; `--coords-out` names another file).
 
 use std::path::PathBuf;
