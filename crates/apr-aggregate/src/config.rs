@@ -71,7 +71,7 @@ pub struct AggregateConfig {
     /// Centre of the crop sphere.
     pub crop_center: CropCenter,
     /// N_disturb, non-key frames whose pose is rotated at random before aggregation \[frames\]
-    /// (paper Table 5: 0..5 of 6); 0 = off.
+    /// (paper Table 4: 0..5 of 6); 0 = off.
     pub num_disturbed: usize,
     /// The kind of random rotation applied to disturbed frames.
     pub disturbance: Disturbance,

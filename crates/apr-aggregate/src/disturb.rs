@@ -1,4 +1,4 @@
-//! The robustness study's pose disturbance (paper §4.4 and Table 5, "N_disturb").
+//! The robustness study's pose disturbance (paper §5, "Robustness Analysis", and Table 4, "N_disturb").
 //!
 //! N of the 2ψ non-key frames get a random rotation composed on the right of their pose,
 //! `world_from_frame · R`, i.e. a rotation about the frame's own LiDAR origin, before they are
