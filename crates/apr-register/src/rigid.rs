@@ -142,6 +142,16 @@ impl Moments {
                 reason: "SVD did not converge",
             });
         };
+        // The rotation is determined only when the cross-covariance has rank ≥ 2: points on one
+        // line (or all at one place) leave the rotation about that line free, and any answer
+        // would be an arbitrary one reported as a fit.
+        let mut sv: Vec<f64> = svd.singular_values.iter().copied().collect();
+        sv.sort_by(|a, b| b.total_cmp(a));
+        if !(sv[1] > 1e-9 * sv[0]) {
+            return Err(Error::Degenerate {
+                reason: "the points are collinear or coincide: the rotation about their line is undetermined",
+            });
+        }
         let vu = vt.transpose() * u.transpose();
         let d = if vu.determinant() < 0.0 { -1.0 } else { 1.0 };
         let r = vt.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();

@@ -222,16 +222,15 @@ fn features_and_fits_reject_bad_inputs() {
 }
 
 /// Correspondences that support no rigid motion give an error, never a pose reported as
-/// converged with fewer inliers than the minimal sample it was fitted to: a 20 m triangle
-/// matched to a copy shrunk by 8 % passes the EdgeLength checker (ratio 0.92 ≥ 0.9) with the
-/// distance checker off, but no rigid fit brings more than one vertex within 0.3 m.
+/// converged with fewer inliers than the minimal sample it was fitted to: a 10 m right triangle
+/// against a copy whose third vertex is lifted 3 m passes the EdgeLength checker (ratios ≥ 0.95)
+/// with the distance checker off; the best rigid fit leaves residuals of 0.19, 0.08 and 0.27 m,
+/// so at a 0.2 m threshold only two of the three correspondences it was fitted to agree.
 #[test]
 fn an_estimate_below_the_minimal_sample_is_an_error() {
-    let p = vec![[0.0f32, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 20.0, 0.0]];
-    let q: Vec<[f32; 3]> = p
-        .iter()
-        .map(|a| [0.92 * a[0] + 5.0, 0.92 * a[1], a[2]])
-        .collect();
+    let p = vec![[0.0f32, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]];
+    let mut q = p.clone();
+    q[2][2] = 3.0;
     let c = [(0, 0), (1, 1), (2, 2)]
         .map(|(s, t)| Correspondence {
             source: s,
@@ -240,20 +239,39 @@ fn an_estimate_below_the_minimal_sample_is_an_error() {
         .to_vec();
     let cfg = RansacConfig {
         max_iterations: 1000,
-        max_correspondence_distance: 0.3,
+        max_correspondence_distance: 0.2,
         distance_threshold: None,
         ..RansacConfig::fpfh_baseline()
     };
     match ransac_from_correspondences(&p, &q, &c, &cfg) {
         Err(Error::Unsupported {
-            num_inliers,
+            num_inliers: 2,
             need: 3,
             ..
-        }) => assert!(num_inliers < 3),
-        other => panic!("expected Unsupported, got {other:?}"),
+        }) => {}
+        other => panic!("expected Unsupported with 2 inliers, got {other:?}"),
     }
-    // The same triangle unshrunk registers (the check is not a blanket refusal).
-    let exact: Vec<[f32; 3]> = p.iter().map(|a| [a[0] + 5.0, a[1], a[2]]).collect();
-    let r = ransac_from_correspondences(&p, &exact, &c, &cfg).unwrap();
+    // The same triangle unlifted registers (the check is not a blanket refusal).
+    let r = ransac_from_correspondences(&p, &p, &c, &cfg).unwrap();
     assert_eq!(r.num_inliers, 3);
+}
+
+/// Points on one line leave the rotation about it free: every hypothesis is refused (the fit
+/// reports the degeneracy) instead of an arbitrary rotation reported as converged.
+#[test]
+fn collinear_correspondences_give_no_pose() {
+    let p: Vec<[f32; 3]> = (0..50).map(|i| [i as f32 * 0.37 - 9.0, 0.0, 0.0]).collect();
+    let q: Vec<[f32; 3]> = p.iter().map(|a| [a[0] + 2.0, a[1], a[2]]).collect();
+    let c: Vec<Correspondence> = (0..50)
+        .map(|i| Correspondence {
+            source: i,
+            target: i,
+        })
+        .collect();
+    let cfg = RansacConfig {
+        max_iterations: 500,
+        ..RansacConfig::fpfh_baseline()
+    };
+    let r = ransac_from_correspondences(&p, &q, &c, &cfg);
+    assert!(matches!(r, Err(Error::NoValidHypothesis { .. })), "{r:?}");
 }
