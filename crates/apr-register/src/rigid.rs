@@ -147,7 +147,9 @@ impl Moments {
         // would be an arbitrary one reported as a fit.
         let mut sv: Vec<f64> = svd.singular_values.iter().copied().collect();
         sv.sort_by(|a, b| b.total_cmp(a));
-        if !(sv[1] > 1e-9 * sv[0]) {
+        // (NaN singular values count as undetermined too.)
+        let determined = sv[1] > 1e-9 * sv[0];
+        if !determined {
             return Err(Error::Degenerate {
                 reason: "the points are collinear or coincide: the rotation about their line is undetermined",
             });
