@@ -95,6 +95,19 @@ max_pairs = 2
     path
 }
 
+/// `apr eval --pairs LIST --dataset DATA --out OUT`, more options to add.
+fn eval(list: &Path, data: &Path, out: &Path) -> Command {
+    let mut c = apr();
+    c.arg("eval")
+        .arg("--pairs")
+        .arg(list)
+        .arg("--dataset")
+        .arg(data)
+        .arg("--out")
+        .arg(out);
+    c
+}
+
 fn train(cfg: &Path, runs: &Path) -> Command {
     let mut c = apr();
     c.arg("train")
@@ -207,20 +220,14 @@ fn interrupted_and_killed_runs_resume_to_the_uninterrupted_curve() {
         .collect();
     std::fs::write(&list, format!("sequence,t0,t1\n{rows}")).unwrap();
     let eval_out = dir.path().join("eval-int");
-    let eval = || {
-        let mut c = apr();
-        c.arg("eval")
-            .arg("--weights")
+    let searched = || {
+        let mut c = eval(&list, &data, &eval_out);
+        c.arg("--weights")
             .arg(format!("FCGF={}", encoder.display()))
-            .args(["--no-fpfh", "--heading-search", "12", "--pairs"])
-            .arg(&list)
-            .arg("--dataset")
-            .arg(&data)
-            .arg("--out")
-            .arg(&eval_out);
+            .args(["--no-fpfh", "--heading-search", "12"]);
         c
     };
-    let child = eval().stderr(Stdio::piped()).spawn().unwrap();
+    let child = searched().stderr(Stdio::piped()).spawn().unwrap();
     let log = eval_out.join("records.jsonl");
     let start = Instant::now();
     while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 2 {
@@ -245,7 +252,7 @@ fn interrupted_and_killed_runs_resume_to_the_uninterrupted_curve() {
         md.contains(&format!("Partial: {done} of the 10 pairs")),
         "{md}"
     );
-    let out = eval().arg("--resume").output().unwrap();
+    let out = searched().arg("--resume").output().unwrap();
     assert!(out.status.success(), "{}", text(&out.stderr));
     let md = std::fs::read_to_string(eval_out.join("report.md")).unwrap();
     assert!(!md.contains("Partial"), "{md}");
@@ -404,14 +411,7 @@ fn eval_fails_when_no_pair_can_be_loaded() {
     let dir = tempfile::tempdir().unwrap();
     let list = dir.path().join("far.csv");
     std::fs::write(&list, "sequence,t0,t1\n00,500,510\n00,600,620\n").unwrap();
-    let out = apr()
-        .arg("eval")
-        .arg("--pairs")
-        .arg(&list)
-        .arg("--dataset")
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.path().join("eval"))
+    let out = eval(&list, &data, &dir.path().join("eval"))
         .output()
         .unwrap();
     let err = text(&out.stderr);
@@ -422,14 +422,7 @@ fn eval_fails_when_no_pair_can_be_loaded() {
     assert_eq!(csv.matches("load_failed").count(), 2, "{csv}");
 
     std::fs::write(&list, "sequence,t0,t1\n00,5,12\n00,7,7\n").unwrap();
-    let out = apr()
-        .arg("eval")
-        .arg("--pairs")
-        .arg(&list)
-        .arg("--dataset")
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.path().join("eval2"))
+    let out = eval(&list, &data, &dir.path().join("eval2"))
         .output()
         .unwrap();
     let err = text(&out.stderr);
@@ -471,20 +464,13 @@ fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
         .map(|k| format!("00,{},{}\n", 5 + 8 * k, 9 + 8 * k))
         .collect();
     std::fs::write(&list, format!("sequence,t0,t1\n{pairs}")).unwrap();
-    let eval = |out: &str, extra: &[&str]| {
-        apr()
-            .arg("eval")
-            .arg("--pairs")
-            .arg(&list)
-            .arg("--dataset")
-            .arg(&data)
-            .arg("--out")
-            .arg(dir.path().join(out))
+    let evaluate = |out: &str, extra: &[&str]| {
+        eval(&list, &data, &dir.path().join(out))
             .args(extra)
             .output()
             .unwrap()
     };
-    let out = eval("whole", &["--json"]);
+    let out = evaluate("whole", &["--json"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let whole = outcome_columns(&dir.path().join("whole/results.csv"));
     assert_eq!(whole.len(), 6);
@@ -502,7 +488,7 @@ fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
 
     // What a kill during the fourth pair leaves: the settings, three pairs, a torn line.
     let run = dir.path().join("killed");
-    let out = eval("killed", &[]);
+    let out = evaluate("killed", &[]);
     assert!(out.status.success());
     let log = std::fs::read_to_string(run.join("records.jsonl")).unwrap();
     let lines: Vec<&str> = log.lines().collect();
@@ -517,12 +503,12 @@ fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
         std::fs::remove_file(run.join(f)).unwrap();
     }
 
-    let out = eval("killed", &["--resume", "--seed", "1"]);
+    let out = evaluate("killed", &["--resume", "--seed", "1"]);
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("`seed` differs"), "{err}");
 
-    let out = eval("killed", &["--resume"]);
+    let out = evaluate("killed", &["--resume"]);
     let err = text(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("3 of the 6 pairs"), "{err}");
@@ -540,7 +526,7 @@ fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
     // A new evaluation (no --resume) into a used folder starts from an empty one.
     let stale = run.join("bev").join("stale.png");
     std::fs::write(&stale, b"old").unwrap();
-    let out = eval("killed", &["--max-pairs", "2"]);
+    let out = evaluate("killed", &["--max-pairs", "2"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert!(!stale.exists());
     assert_eq!(outcome_columns(&run.join("results.csv")).len(), 2);

@@ -116,11 +116,7 @@ pub fn write_atomic_with(
     let name = path
         .file_name()
         .ok_or_else(|| Error::io(path, std::io::Error::other("no file name")))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
+    let tmp = dir.join(temporary_name(&name.to_string_lossy()));
     let result = (|| {
         let mut file = std::fs::File::create(&tmp)?;
         {
@@ -141,6 +137,38 @@ pub fn write_atomic_with(
         let _ = std::fs::remove_file(&tmp);
     }
     result.map_err(|e| Error::io(path, e))
+}
+
+/// The temporary file [`write_atomic_with`] writes `name` through: `.<name>.tmp<pid>`.
+fn temporary_name(name: &str) -> String {
+    format!(".{name}.tmp{}", std::process::id())
+}
+
+/// Whether `file_name` is a temporary of [`write_atomic_with`] (of any process).
+fn is_temporary_name(file_name: &str) -> bool {
+    file_name.starts_with('.')
+        && file_name
+            .rsplit_once(".tmp")
+            .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// Removes the temporaries that saves interrupted by a kill left in `dir` (a kill between
+/// creating and renaming one leaves it behind); returns the paths removed. Call it when no
+/// other process writes into `dir`.
+pub fn remove_stale_temporaries(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut removed = Vec::new();
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(removed),
+        Err(e) => return Err(Error::io(dir, e)),
+    };
+    for e in entries.flatten() {
+        if is_temporary_name(&e.file_name().to_string_lossy()) {
+            std::fs::remove_file(e.path()).map_err(|err| Error::io(e.path(), err))?;
+            removed.push(e.path());
+        }
+    }
+    Ok(removed)
 }
 
 fn tensor_bytes(t: &Tensor) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
@@ -518,5 +546,26 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
+    }
+
+    #[test]
+    fn stale_temporaries_are_recognised_and_removed() {
+        assert!(is_temporary_name(&temporary_name("last.safetensors")));
+        assert!(is_temporary_name(".last.safetensors.tmp123"));
+        for keep in [
+            "last.safetensors",
+            ".last.safetensors.tmp",
+            ".x.tmpab",
+            "a.tmp12",
+        ] {
+            assert!(!is_temporary_name(keep), "{keep}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        for f in [".last.safetensors.tmp42", "last.safetensors"] {
+            std::fs::write(dir.path().join(f), b"x").unwrap();
+        }
+        let removed = remove_stale_temporaries(dir.path()).unwrap();
+        assert_eq!(removed, [dir.path().join(".last.safetensors.tmp42")]);
+        assert!(dir.path().join("last.safetensors").exists());
     }
 }

@@ -524,11 +524,12 @@ pub fn write_outputs(
     preamble: &[String],
 ) -> anyhow::Result<Written> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let [results_csv, report_md, report_json, chart_png] = OUTPUT_FILES.map(|f| dir.join(f));
     let w = Written {
-        results_csv: dir.join("results.csv"),
-        report_md: dir.join("report.md"),
-        report_json: dir.join("report.json"),
-        chart_png: dir.join("rr_vs_distance.png"),
+        results_csv,
+        report_md,
+        report_json,
+        chart_png,
         bev: Vec::new(),
     };
     write(&w.results_csv, records_csv(&report.records).as_bytes())?;
@@ -543,7 +544,7 @@ pub fn write_outputs(
         &w.chart_png,
         &rr_chart(report).render(1000, 600).encode_png()?,
     )?;
-    let bev_dir = dir.join("bev");
+    let bev_dir = dir.join(BEV_DIR);
     std::fs::create_dir_all(&bev_dir).with_context(|| format!("creating {}", bev_dir.display()))?;
     let mut w = w;
     for m in &report.methods {
@@ -936,6 +937,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     nothing_evaluated(&report, &written.results_csv)
 }
 
+/// The files [`write_outputs`] writes: results, report, JSON, chart (in this order).
+const OUTPUT_FILES: [&str; 4] = [
+    "results.csv",
+    "report.md",
+    "report.json",
+    "rr_vs_distance.png",
+];
+
+/// The folder of the bird's-eye views [`write_outputs`] draws.
+const BEV_DIR: &str = "bev";
+
 /// The file of `apr eval`'s incremental records, in its output folder.
 pub const RECORDS_LOG: &str = "records.jsonl";
 
@@ -997,21 +1009,14 @@ fn read_log(
 /// Removes what an earlier evaluation wrote into `dir`, so that a new one leaves nothing
 /// stale beside its own outputs.
 pub fn remove_outputs(dir: &Path) -> anyhow::Result<()> {
-    for name in [
-        RECORDS_LOG,
-        "results.csv",
-        "report.md",
-        "report.json",
-        "rr_vs_distance.png",
-        "pairs.csv",
-    ] {
+    for name in OUTPUT_FILES.iter().chain(&[RECORDS_LOG, "pairs.csv"]) {
         let p = dir.join(name);
         if p.exists() {
             std::fs::remove_file(&p)
                 .with_context(|| format!("removing the old {}", p.display()))?;
         }
     }
-    let bev = dir.join("bev");
+    let bev = dir.join(BEV_DIR);
     if bev.is_dir() {
         std::fs::remove_dir_all(&bev)
             .with_context(|| format!("removing the old {}", bev.display()))?;

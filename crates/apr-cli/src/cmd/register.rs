@@ -217,6 +217,17 @@ impl Summary {
         v
     }
 
+    /// Each stage's pose error against the ground truth (none without one).
+    fn errors(&self) -> Vec<(&'static str, apr_register::PoseError)> {
+        let Some(truth) = &self.truth else {
+            return Vec::new();
+        };
+        self.stages()
+            .into_iter()
+            .map(|(name, estimate)| (name, pose_error(&estimate, truth)))
+            .collect()
+    }
+
     fn print_text(&self) {
         println!("target_from_source =");
         let m = self.estimate.to_homogeneous();
@@ -248,20 +259,17 @@ impl Summary {
             .map(|(n, t)| format!("{n} {t:.1}"))
             .collect();
         println!("time [ms]: {}", times.join(", "));
-        if let Some(truth) = &self.truth {
-            for (name, estimate) in self.stages() {
-                let e = pose_error(&estimate, truth);
-                let verdicts: Vec<String> = SuccessCriterion::NAMED
-                    .iter()
-                    .map(|(n, c)| format!("{n} {}", if c.accepts(&e) { "ok" } else { "FAIL" }))
-                    .collect();
-                println!(
-                    "{name}: RRE {:.4} deg, RTE {:.4} m: {}",
-                    e.rre_deg,
-                    e.rte_m,
-                    verdicts.join(", ")
-                );
-            }
+        for (name, e) in self.errors() {
+            let verdicts: Vec<String> = SuccessCriterion::NAMED
+                .iter()
+                .map(|(n, c)| format!("{n} {}", if c.accepts(&e) { "ok" } else { "FAIL" }))
+                .collect();
+            println!(
+                "{name}: RRE {:.4} deg, RTE {:.4} m: {}",
+                e.rre_deg,
+                e.rte_m,
+                verdicts.join(", ")
+            );
         }
     }
 
@@ -270,11 +278,10 @@ impl Summary {
         let rows: Vec<[f64; 4]> = (0..4)
             .map(|r| [m[(r, 0)], m[(r, 1)], m[(r, 2)], m[(r, 3)]])
             .collect();
-        let verdicts = self.truth.as_ref().map(|truth| {
-            self.stages()
+        let verdicts = self.truth.is_some().then(|| {
+            self.errors()
                 .into_iter()
-                .map(|(name, estimate)| {
-                    let e = pose_error(&estimate, truth);
+                .map(|(name, e)| {
                     let mut v = serde_json::json!({
                         "stage": name,
                         "rre_deg": e.rre_deg,

@@ -158,7 +158,14 @@ fn train(
     let data = open_data(config)?;
     std::fs::create_dir_all(&checkpoints)
         .with_context(|| format!("creating {}", checkpoints.display()))?;
-    remove_stale_temporaries(&checkpoints);
+    match apr_train::checkpoint::remove_stale_temporaries(&checkpoints) {
+        Ok(removed) => {
+            for p in removed {
+                tracing::info!(file = %p.display(), "removed a stale temporary file");
+            }
+        }
+        Err(e) => eprintln!("warning: {e}"),
+    }
     let metrics = run_dir.join("metrics.jsonl");
     if let Some(ck) = resume_from {
         let state = Checkpoint::read(ck)?
@@ -244,29 +251,6 @@ fn train(
         }
     }
     Ok(())
-}
-
-/// Removes the `.<file>.tmp<pid>` files that a save interrupted by a kill leaves in the
-/// checkpoint folder (`apr_train::checkpoint::write_atomic_with`), so they do not pile up.
-fn remove_stale_temporaries(dir: &Path) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in entries.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let stale = name.starts_with('.')
-            && name
-                .rsplit_once(".tmp")
-                .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()));
-        if stale {
-            match std::fs::remove_file(e.path()) {
-                Ok(()) => {
-                    tracing::info!(file = %e.path().display(), "removed a stale temporary file")
-                }
-                Err(err) => eprintln!("warning: could not remove {}: {err}", e.path().display()),
-            }
-        }
-    }
 }
 
 /// The git revision the binary was built from (`build.rs`), with a newline.
