@@ -142,7 +142,7 @@ fn main() -> Result<(), String> {
         let tgt = apr_cloud::io::read_kitti_bin(&p.target).map_err(|e| e.to_string())?;
         for seed in 0..repeats {
             let mut cfg = FpfhRegistrationConfig::default();
-            cfg.ransac.seed = seed;
+            cfg.estimator = cfg.estimator.with_seed(seed);
             let t0 = Instant::now();
             let out = register_fpfh(&src, &tgt, &cfg);
             let wall = t0.elapsed().as_secs_f64() * 1e3;
@@ -155,11 +155,11 @@ fn main() -> Result<(), String> {
                             ms(t.voxel),
                             ms(t.features),
                             ms(t.matching),
-                            ms(t.ransac),
+                            ms(t.estimation),
                             ms(t.icp),
                             ms(t.total()),
                         ],
-                        pose_error(&o.ransac.target_from_source, &p.truth),
+                        pose_error(&o.global.target_from_source, &p.truth),
                         pose_error(&o.registration.target_from_source, &p.truth),
                     )
                 }

@@ -36,7 +36,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         "target_from_source =\n{}",
         out.registration.target_from_source.to_homogeneous()
     );
-    println!("RANSAC: {}", out.ransac);
+    println!("RANSAC: {}", out.global);
     if let Some(icp) = &out.icp {
         println!("ICP:    {icp}");
     }
@@ -49,14 +49,14 @@ fn main() -> Result<(), Box<dyn Error>> {
         t.voxel.as_secs_f64() * 1e3,
         t.features.as_secs_f64() * 1e3,
         t.matching.as_secs_f64() * 1e3,
-        t.ransac.as_secs_f64() * 1e3,
+        t.estimation.as_secs_f64() * 1e3,
         t.icp.as_secs_f64() * 1e3,
         t.total().as_secs_f64() * 1e3,
     );
     if let Some(gt) = args.get(2) {
         let truth = read_gt(gt)?;
         for (stage, reg) in [
-            ("RANSAC", Some(&out.ransac)),
+            ("RANSAC", Some(&out.global)),
             ("final", Some(&out.registration)),
         ] {
             let Some(reg) = reg else { continue };

@@ -98,19 +98,21 @@ pub enum Error {
         /// Hypotheses drawn.
         num_iterations: usize,
     },
-    /// RANSAC's best estimate has fewer inliers than a minimal sample (`ransac_n`): no subset
-    /// of the correspondences as large as the one it was fitted to agrees with it, so there is
-    /// no estimate to report.
+    /// The estimator's best estimate has fewer inliers than a minimal sample (RANSAC:
+    /// `ransac_n`; the graph estimator: 3): no subset of the correspondences as large as the
+    /// one it was fitted to agrees with it, so there is no estimate to report.
     #[error(
-        "RANSAC's best estimate has {num_inliers} inliers, fewer than the {need} of a minimal \
-         sample, after {num_iterations} iterations: the correspondences support no pose"
+        "{estimator}'s best estimate has {num_inliers} inliers, fewer than the {need} of a \
+         minimal sample, after {num_iterations} hypotheses: the correspondences support no pose"
     )]
     Unsupported {
+        /// The estimator (`RANSAC`, `the graph estimator`).
+        estimator: &'static str,
         /// Inliers of the best estimate.
         num_inliers: usize,
         /// `ransac_n`.
         need: usize,
-        /// Hypotheses drawn.
+        /// Hypotheses scored.
         num_iterations: usize,
     },
     /// An error from `apr-cloud` (k-d tree construction, voxelization).

@@ -38,7 +38,9 @@
 //! its unit and source.
 
 mod error;
+mod estimator;
 mod features;
+mod graph;
 mod icp;
 mod matching;
 mod metrics;
@@ -50,10 +52,14 @@ mod result;
 mod rigid;
 
 pub use error::{Error, Result};
+pub use estimator::{
+    Estimator, EstimatorKind, FeatureRegistration, Matches, match_with_distances, register_features,
+};
 pub use features::{
     FPFH_DIM, FpfhConfig, NormalConfig, NormalOrientation, compute_fpfh, compute_fpfh_with_normals,
     compute_normals, compute_normals_and_fpfh, estimate_normals,
 };
+pub use graph::{GraphConfig, GraphScoring, graph_from_correspondences};
 pub use icp::{IcpConfig, IcpMethod, RobustKernel, evaluate_registration, icp, icp_with_tree};
 pub use matching::{
     Correspondence, FeatureNeighbor, FeatureView, Features, match_features, nearest_features,

@@ -1,17 +1,19 @@
 //! The whole FPFH pipeline of the project's baseline, as one call: voxel downsampling →
-//! normals → FPFH → feature correspondences → RANSAC → optional ICP, each stage timed.
+//! normals → FPFH → [`crate::register_features`] (feature correspondences → RANSAC or the
+//! graph estimator) → optional ICP, each stage timed.
 //!
 //! This composes the public functions of the other modules and nothing else, so any stage can
-//! be replaced (learned features go to [`crate::ransac_from_features`] directly).
+//! be replaced (learned features go to [`crate::register_features`] directly).
 
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, check_positive};
+use crate::estimator::{Estimator, register_features};
 use crate::features::{FpfhConfig, NormalConfig, compute_normals_and_fpfh};
 use crate::icp::{IcpConfig, icp};
-use crate::ransac::{RansacConfig, feature_correspondences, ransac_from_correspondences};
+use crate::ransac::RansacConfig;
 use crate::result::Registration;
 use apr_cloud::{PointCloud, voxel};
 
@@ -27,7 +29,7 @@ pub enum Downsample {
 
 /// Parameters of [`register_fpfh`]. Defaults: the FPFH baseline of
 /// `../shared/peers/bench_o3d_reg.py` (0.3 m centroid voxels, normals 0.6 m / 30, FPFH
-/// 1.5 m / 100, [`RansacConfig::fpfh_baseline`], point-to-plane ICP 0.6 m).
+/// 1.5 m / 100, RANSAC [`RansacConfig::fpfh_baseline`], point-to-plane ICP 0.6 m).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FpfhRegistrationConfig {
@@ -39,8 +41,9 @@ pub struct FpfhRegistrationConfig {
     pub normals: NormalConfig,
     /// FPFH.
     pub fpfh: FpfhConfig,
-    /// RANSAC.
-    pub ransac: RansacConfig,
+    /// The global estimator (`[estimator.ransac]` or `[estimator.graph]`). Default RANSAC
+    /// with [`RansacConfig::fpfh_baseline`].
+    pub estimator: Estimator,
     /// ICP refinement on the downsampled clouds; `None` skips it.
     pub icp: Option<IcpConfig>,
 }
@@ -52,7 +55,7 @@ impl Default for FpfhRegistrationConfig {
             downsample: Downsample::Centroid,
             normals: NormalConfig::default(),
             fpfh: FpfhConfig::default(),
-            ransac: RansacConfig::fpfh_baseline(),
+            estimator: Estimator::Ransac(RansacConfig::fpfh_baseline()),
             icp: Some(IcpConfig::default()),
         }
     }
@@ -67,8 +70,8 @@ pub struct StageTimings {
     pub features: Duration,
     /// Nearest neighbours in feature space (and the mutual filter).
     pub matching: Duration,
-    /// RANSAC hypotheses.
-    pub ransac: Duration,
+    /// The global estimator (RANSAC hypotheses or the correspondence graph).
+    pub estimation: Duration,
     /// ICP (zero when skipped).
     pub icp: Duration,
 }
@@ -76,17 +79,17 @@ pub struct StageTimings {
 impl StageTimings {
     /// Sum of all stages.
     pub fn total(&self) -> Duration {
-        self.voxel + self.features + self.matching + self.ransac + self.icp
+        self.voxel + self.features + self.matching + self.estimation + self.icp
     }
 }
 
 /// Everything [`register_fpfh`] produced.
 #[derive(Debug, Clone)]
 pub struct FpfhRegistration {
-    /// The final estimate: ICP's when it ran, RANSAC's otherwise.
+    /// The final estimate: ICP's when it ran, the global estimator's otherwise.
     pub registration: Registration,
-    /// RANSAC's estimate.
-    pub ransac: Registration,
+    /// The global estimator's estimate (RANSAC's or the graph's).
+    pub global: Registration,
     /// ICP's estimate, when it ran.
     pub icp: Option<Registration>,
     /// The downsampled source, with normals.
@@ -104,15 +107,15 @@ fn downsample(cloud: &PointCloud, size: f32, how: Downsample) -> Result<PointClo
     })
 }
 
-/// Registers `source` to `target` with FPFH + RANSAC (+ ICP), returning `target_from_source`
-/// and the stage results.
+/// Registers `source` to `target` with FPFH + the configured estimator (+ ICP), returning
+/// `target_from_source` and the stage results.
 pub fn register_fpfh(
     source: &PointCloud,
     target: &PointCloud,
     cfg: &FpfhRegistrationConfig,
 ) -> Result<FpfhRegistration> {
     check_positive("voxel_size", cfg.voxel_size as f64)?;
-    cfg.ransac.validate()?;
+    cfg.estimator.validate()?;
     if let Some(icp_cfg) = &cfg.icp {
         icp_cfg.validate()?;
     }
@@ -134,19 +137,22 @@ pub fn register_fpfh(
     tgt.set_normals(Some(n_tgt))?;
     timings.features = t.elapsed();
 
-    let t = Instant::now();
-    let corr = feature_correspondences(f_src.view(), f_tgt.view(), &cfg.ransac)?;
-    timings.matching = t.elapsed();
+    let matched = register_features(
+        src.positions(),
+        tgt.positions(),
+        f_src.view(),
+        f_tgt.view(),
+        &cfg.estimator,
+    )?;
+    timings.matching = matched.matching;
+    timings.estimation = matched.estimation;
+    let global = matched.registration;
 
-    let t = Instant::now();
-    let ransac = ransac_from_correspondences(src.positions(), tgt.positions(), &corr, &cfg.ransac)?;
-    timings.ransac = t.elapsed();
-
-    let mut final_reg = ransac;
+    let mut final_reg = global;
     let mut icp_reg = None;
     if let Some(icp_cfg) = &cfg.icp {
         let t = Instant::now();
-        let r = icp(&src, &tgt, &ransac.target_from_source, icp_cfg)?;
+        let r = icp(&src, &tgt, &global.target_from_source, icp_cfg)?;
         timings.icp = t.elapsed();
         final_reg = r;
         icp_reg = Some(r);
@@ -154,7 +160,7 @@ pub fn register_fpfh(
     tracing::debug!(?timings, "FPFH registration finished");
     Ok(FpfhRegistration {
         registration: final_reg,
-        ransac,
+        global,
         icp: icp_reg,
         source: src,
         target: tgt,

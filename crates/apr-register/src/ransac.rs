@@ -493,7 +493,7 @@ fn edge_length_ok(s: &[Vector3<f64>], t: &[Vector3<f64>], sim: f64) -> bool {
     true
 }
 
-fn check_correspondences(
+pub(crate) fn check_correspondences(
     source: &[[f32; 3]],
     target: &[[f32; 3]],
     corr: &[Correspondence],
@@ -662,6 +662,7 @@ pub fn ransac_from_correspondences(
         // Not even a minimal sample agrees with the estimate: it is not supported by the data
         // (two 3-point clouds used to come back "converged" with one inlier).
         return Err(Error::Unsupported {
+            estimator: "RANSAC",
             num_inliers,
             need: cfg.ransac_n,
             num_iterations,

@@ -59,9 +59,9 @@ fn fpfh_ransac_icp_passes_the_strict_criterion_on_frames_0_and_10() {
     let source = apr_cloud::io::read_kitti_bin(&dir.join("velodyne/000010.bin")).unwrap();
     let target = apr_cloud::io::read_kitti_bin(&dir.join("velodyne/000000.bin")).unwrap();
     let out = register_fpfh(&source, &target, &FpfhRegistrationConfig::default()).unwrap();
-    let e_ransac = pose_error(&out.ransac.target_from_source, &truth);
+    let e_ransac = pose_error(&out.global.target_from_source, &truth);
     let e = pose_error(&out.registration.target_from_source, &truth);
-    println!("RANSAC {e_ransac:?} ({}), final {e:?}", out.ransac);
+    println!("RANSAC {e_ransac:?} ({}), final {e:?}", out.global);
     assert!(
         SuccessCriterion::LOOSE.accepts(&e_ransac),
         "RANSAC {e_ransac:?}"

@@ -5,7 +5,8 @@
 mod common;
 
 use apr_register::{
-    FpfhConfig, FpfhRegistrationConfig, NormalConfig, RansacConfig, pose_error, register_fpfh,
+    Estimator, FpfhConfig, FpfhRegistrationConfig, NormalConfig, RansacConfig, pose_error,
+    register_fpfh,
 };
 use apr_sim::Simulation;
 
@@ -37,24 +38,24 @@ fn frames_ten_metres_apart_register_with_fpfh_ransac() {
             radius: 5.0 * voxel,
             ..FpfhConfig::default()
         },
-        ransac: RansacConfig {
+        estimator: Estimator::Ransac(RansacConfig {
             max_correspondence_distance: 2.0 * f64::from(voxel),
             distance_threshold: Some(2.0 * f64::from(voxel)),
             ..RansacConfig::fpfh_baseline()
-        },
+        }),
         icp: None,
         ..FpfhRegistrationConfig::default()
     };
     let src = sim.scan(source).unwrap().cloud;
     let tgt = sim.scan(target).unwrap().cloud;
     let out = register_fpfh(&src, &tgt, &cfg).unwrap();
-    let e = pose_error(&out.ransac.target_from_source, &truth);
+    let e = pose_error(&out.global.target_from_source, &truth);
     println!(
         "frames {source} → {target} ({d:.1} m, {} / {} points after {voxel} m voxels): {e:?}",
         out.source.len(),
         out.target.len()
     );
-    assert!(e.rre_deg < 5.0 && e.rte_m < 2.0, "{e:?} ({})", out.ransac);
+    assert!(e.rre_deg < 5.0 && e.rte_m < 2.0, "{e:?} ({})", out.global);
     // Registering the frame with itself moved by the wrong pose would fail: the estimate is
     // not the identity.
     let identity = pose_error(&apr_cloud::Pose::identity(), &truth);

@@ -101,6 +101,11 @@ pub struct Args {
     /// Also evaluate each learned method's seeded, untrained initial weights.
     #[arg(long)]
     pub random_init: bool,
+    /// Global estimators, comma-separated, each a row per method: `ransac` (Open3D's, the
+    /// reference), `graph` (the correspondence-graph estimator; rows named `NAME [graph]`).
+    #[arg(long, value_delimiter = ',', default_value = "ransac",
+          value_parser = super::register::parse_estimator)]
+    pub estimator: Vec<apr_register::EstimatorKind>,
     /// RANSAC iteration budget in hypotheses (the reference: 4 000 000, never stopping early).
     #[arg(long, default_value_t = 4_000_000)]
     pub ransac_iterations: usize,
@@ -795,6 +800,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "seed": args.seed,
         "sample_points": args.sample_points,
         "ransac_iterations": args.ransac_iterations,
+        "estimators": args.estimator.iter().map(|k| k.name()).collect::<Vec<_>>(),
         "heading": args.heading_search.map(|n| (n, args.heading_probe_iterations, args.heading_probe_points, args.heading_finalists, format!("{:?}", args.heading_probe))),
     });
     let log_path = out.join(RECORDS_LOG);
@@ -821,6 +827,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.ransac.seed = args.seed;
     cfg.sample_seed = args.seed;
     cfg.sample_points = args.sample_points;
+    cfg.estimators = args.estimator.clone();
     if args.icp {
         cfg.icp = Some(apr_register::IcpConfig::default());
     }

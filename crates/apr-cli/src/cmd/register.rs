@@ -20,8 +20,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use apr_cloud::Pose;
 use apr_register::{
-    FpfhRegistrationConfig, Registration, SuccessCriterion, encode_aligned_pair_ply, pose_error,
-    register_fpfh,
+    Estimator, EstimatorKind, FpfhRegistrationConfig, GraphConfig, Registration, SuccessCriterion,
+    encode_aligned_pair_ply, pose_error, register_fpfh,
 };
 
 /// Descriptor used for the correspondences.
@@ -68,6 +68,11 @@ pub struct Args {
     /// Write both clouds, the source aligned, coloured apart, as a binary PLY.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Global estimator on the feature matches: `ransac` (Open3D's RANSAC) or `graph` (the
+    /// correspondence-graph estimator: pairwise length consistency, second-order
+    /// compatibility, seeds grown into consensus sets).
+    #[arg(long, default_value = "ransac", value_parser = parse_estimator)]
+    pub estimator: EstimatorKind,
     /// RANSAC iteration cap (FPFH and learned descriptors alike).
     #[arg(long, default_value_t = 50_000)]
     pub ransac_iterations: usize,
@@ -83,6 +88,14 @@ pub struct Args {
     /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
     #[arg(long)]
     pub threads: Option<usize>,
+}
+
+/// Parses an [`EstimatorKind`] name for clap.
+pub fn parse_estimator(s: &str) -> Result<EstimatorKind, String> {
+    EstimatorKind::from_name(s).ok_or_else(|| {
+        let names: Vec<&str> = EstimatorKind::ALL.iter().map(|k| k.name()).collect();
+        format!("`{s}`: expected one of {}", names.join(", "))
+    })
 }
 
 fn parse_frames(s: &str) -> Result<(usize, usize), String> {
@@ -149,10 +162,12 @@ pub fn read_matrix(path: &Path) -> anyhow::Result<Pose> {
     Ok(apr_cloud::pose_from_rows(&rows))
 }
 
-/// The configuration for a voxel size: the baseline's radii and thresholds scaled from 0.3 m.
+/// The configuration for a voxel size: the baseline's radii and thresholds scaled from 0.3 m
+/// (the graph estimator's: inlier threshold and NMS radius 2 v, compatibility 4 v).
 pub fn config_for(
     voxel: f32,
     icp: bool,
+    estimator: EstimatorKind,
     ransac_iterations: usize,
     seed: u64,
 ) -> FpfhRegistrationConfig {
@@ -162,10 +177,23 @@ pub fn config_for(
     };
     cfg.normals.radius = 2.0 * voxel;
     cfg.fpfh.radius = 5.0 * voxel;
-    cfg.ransac.max_correspondence_distance = 2.0 * voxel as f64;
-    cfg.ransac.distance_threshold = Some(2.0 * voxel as f64);
-    cfg.ransac.max_iterations = ransac_iterations;
-    cfg.ransac.seed = seed;
+    let v = voxel as f64;
+    cfg.estimator = match estimator {
+        EstimatorKind::Ransac => {
+            let mut r = apr_register::RansacConfig::fpfh_baseline();
+            r.max_correspondence_distance = 2.0 * v;
+            r.distance_threshold = Some(2.0 * v);
+            r.max_iterations = ransac_iterations;
+            r.seed = seed;
+            Estimator::Ransac(r)
+        }
+        EstimatorKind::Graph => Estimator::Graph(GraphConfig {
+            inlier_threshold: 2.0 * v,
+            compatibility_threshold: 4.0 * v,
+            nms_radius: 2.0 * v,
+            ..GraphConfig::fpfh()
+        }),
+    };
     cfg.icp = if icp {
         cfg.icp.map(|mut c| {
             c.max_correspondence_distance = 2.0 * voxel as f64;
@@ -175,6 +203,14 @@ pub fn config_for(
         None
     };
     cfg
+}
+
+/// How the text output names the estimator's stage.
+fn stage_name(kind: EstimatorKind) -> &'static str {
+    match kind {
+        EstimatorKind::Ransac => "RANSAC",
+        EstimatorKind::Graph => "graph",
+    }
 }
 
 fn ms(d: std::time::Duration) -> f64 {
@@ -189,7 +225,8 @@ struct Summary {
     voxels: [usize; 2],
     voxel_m: f32,
     estimate: Pose,
-    ransac: Registration,
+    /// The global estimator's name (`ransac`, `graph`) and result.
+    global: (EstimatorKind, Registration),
     icp: Option<Registration>,
     /// (stage, milliseconds), in order.
     time_ms: Vec<(&'static str, f64)>,
@@ -208,9 +245,9 @@ fn registration_json(r: &Registration) -> serde_json::Value {
 }
 
 impl Summary {
-    /// The stages with their estimates (RANSAC, then ICP when it ran).
+    /// The stages with their estimates (the global estimator, then ICP when it ran).
     fn stages(&self) -> Vec<(&'static str, Pose)> {
-        let mut v = vec![("RANSAC", self.ransac.target_from_source)];
+        let mut v = vec![(stage_name(self.global.0), self.global.1.target_from_source)];
         if let Some(icp) = &self.icp {
             v.push(("ICP", icp.target_from_source));
         }
@@ -249,7 +286,7 @@ impl Summary {
             self.voxel_m,
             self.descriptor
         );
-        println!("RANSAC: {}", self.ransac);
+        println!("{}: {}", stage_name(self.global.0), self.global.1);
         if let Some(icp) = &self.icp {
             println!("ICP:    {icp}");
         }
@@ -301,7 +338,8 @@ impl Summary {
             // The f32's shortest decimal (0.3, not 0.30000001192092896).
             "voxel_m": self.voxel_m.to_string().parse::<f64>().unwrap_or(f64::NAN),
             "target_from_source": rows,
-            "ransac": registration_json(&self.ransac),
+            "estimator": self.global.0.name(),
+            self.global.0.name(): registration_json(&self.global.1),
             "icp": self.icp.as_ref().map(registration_json),
             "time_ms": self.time_ms.iter().map(|(n, t)| (n.to_string(), serde_json::json!(t))).collect::<serde_json::Map<_, _>>(),
             "verdicts": verdicts,
@@ -350,6 +388,7 @@ fn run_learned(
     let mut cfg = apr_train::eval::EvalConfig::default();
     cfg.ransac.max_iterations = args.ransac_iterations;
     cfg.ransac.seed = args.seed;
+    cfg.estimators = vec![args.estimator];
     if args.icp {
         cfg.icp = Some(apr_register::IcpConfig::default());
     }
@@ -358,7 +397,7 @@ fn run_learned(
     let mut time_ms = vec![
         ("descriptors", 1e3 * (s.seconds + t.seconds)),
         ("matching", 1e3 * reg.matching_seconds),
-        ("ransac", 1e3 * reg.ransac_seconds),
+        (args.estimator.name(), 1e3 * reg.estimation_seconds),
     ];
     if let Some(icp) = reg.icp_seconds {
         time_ms.push(("icp", 1e3 * icp));
@@ -370,7 +409,7 @@ fn run_learned(
         voxels: [s.points.len(), t.points.len()],
         voxel_m: voxel,
         estimate: reg.estimate,
-        ransac: reg.ransac,
+        global: (args.estimator, reg.global),
         icp: reg.icp,
         time_ms,
         truth,
@@ -398,7 +437,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(w) = &args.weights {
         return run_learned(&args, w, &source, &target, truth);
     }
-    let cfg = config_for(args.voxel, args.icp, args.ransac_iterations, args.seed);
+    let cfg = config_for(
+        args.voxel,
+        args.icp,
+        args.estimator,
+        args.ransac_iterations,
+        args.seed,
+    );
     let out = register_fpfh(&source, &target, &cfg).context("registering")?;
     let reg = &out.registration;
     let t = &out.timings;
@@ -408,13 +453,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         voxels: [out.source.len(), out.target.len()],
         voxel_m: args.voxel,
         estimate: reg.target_from_source,
-        ransac: out.ransac,
+        global: (args.estimator, out.global),
         icp: out.icp,
         time_ms: vec![
             ("voxel", ms(t.voxel)),
             ("normals+fpfh", ms(t.features)),
             ("matching", ms(t.matching)),
-            ("ransac", ms(t.ransac)),
+            (args.estimator.name(), ms(t.estimation)),
             ("icp", ms(t.icp)),
             ("total", ms(t.total())),
         ],
@@ -450,15 +495,34 @@ mod tests {
 
     #[test]
     fn config_scales_with_the_voxel() {
-        let c = config_for(0.5, true, 1000, 3);
+        let c = config_for(0.5, true, EstimatorKind::Ransac, 1000, 3);
         assert_eq!(c.normals.radius, 1.0);
         assert_eq!(c.fpfh.radius, 2.5);
-        assert_eq!(c.ransac.max_correspondence_distance, 1.0);
+        let Estimator::Ransac(r) = c.estimator else {
+            panic!("{:?}", c.estimator)
+        };
+        assert_eq!(r.max_correspondence_distance, 1.0);
         assert_eq!(c.icp.unwrap().max_correspondence_distance, 1.0);
-        assert_eq!(c.ransac.seed, 3);
-        assert!(config_for(0.3, false, 10, 0).icp.is_none());
+        assert_eq!(r.seed, 3);
+        assert!(
+            config_for(0.3, false, EstimatorKind::Ransac, 10, 0)
+                .icp
+                .is_none()
+        );
         // At 0.3 m the scaled values are the baseline's defaults.
-        let d = config_for(0.3, true, 50_000, 0);
-        assert!((d.ransac.max_correspondence_distance - 0.6).abs() < 1e-6);
+        let d = config_for(0.3, true, EstimatorKind::Ransac, 50_000, 0);
+        assert!((d.estimator.inlier_threshold() - 0.6).abs() < 1e-6);
+        let g = config_for(0.5, false, EstimatorKind::Graph, 10, 0);
+        let Estimator::Graph(g) = g.estimator else {
+            panic!("{:?}", g.estimator)
+        };
+        assert_eq!(
+            (g.inlier_threshold, g.compatibility_threshold, g.nms_radius),
+            (1.0, 2.0, 1.0)
+        );
+        let d = config_for(0.3, false, EstimatorKind::Graph, 10, 0);
+        assert!(
+            (d.estimator.inlier_threshold() - GraphConfig::fpfh().inlier_threshold).abs() < 1e-6
+        );
     }
 }

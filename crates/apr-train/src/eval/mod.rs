@@ -50,8 +50,8 @@ use std::time::Instant;
 use apr_cloud::{PointCloud, Pose};
 use apr_data::Pair;
 use apr_register::{
-    FeatureView, FpfhConfig, IcpConfig, IcpMethod, NormalConfig, PoseError, RansacConfig,
-    Registration, SuccessCriterion,
+    Estimator, EstimatorKind, FeatureView, FpfhConfig, GraphConfig, IcpConfig, IcpMethod,
+    NormalConfig, PoseError, RansacConfig, Registration, SuccessCriterion,
 };
 use serde::{Deserialize, Serialize};
 
@@ -212,6 +212,15 @@ pub struct EvalConfig {
     /// 4 points within 0.3 m) FPFH's few percent of correct matches almost never give a
     /// hypothesis that passes the checkers within a budget that fits a CPU.
     pub fpfh_ransac: Option<RansacConfig>,
+    /// The correspondence-graph estimator of the learned descriptors (default
+    /// [`GraphConfig::default`]: SC²-PCR's KITTI settings, no mutual filter).
+    pub graph: GraphConfig,
+    /// The graph estimator of FPFH; `None` runs FPFH with `graph` too. Default
+    /// [`GraphConfig::fpfh`] (the mutual filter, as FPFH's RANSAC).
+    pub fpfh_graph: Option<GraphConfig>,
+    /// The global estimators evaluated, each a row per method: RANSAC rows carry the method's
+    /// name, graph rows `NAME [graph]` ([`row_name`]). Default RANSAC only (the reference).
+    pub estimators: Vec<EstimatorKind>,
     /// Voxels drawn from each cloud before matching \[points\]; `None` keeps all (`test_apr.py`),
     /// `Some(5000)` is `test_fcgf.py`'s sampling mode.
     pub sample_points: Option<usize>,
@@ -282,6 +291,9 @@ impl Default for EvalConfig {
         EvalConfig {
             ransac: RansacConfig::default(),
             fpfh_ransac: Some(RansacConfig::fpfh_baseline()),
+            graph: GraphConfig::default(),
+            fpfh_graph: Some(GraphConfig::fpfh()),
+            estimators: vec![EstimatorKind::Ransac],
             sample_points: None,
             sample_seed: 0,
             icp: None,
@@ -309,11 +321,54 @@ impl EvalConfig {
         }
     }
 
+    /// The graph-estimator settings of `method`.
+    pub fn graph_for(&self, method: &EvalMethod) -> &GraphConfig {
+        match (&method.kind, &self.fpfh_graph) {
+            (MethodKind::Fpfh(_), Some(g)) => g,
+            _ => &self.graph,
+        }
+    }
+
+    /// The estimator of `kind` with `method`'s settings.
+    pub fn estimator_for(&self, method: &EvalMethod, kind: EstimatorKind) -> Estimator {
+        match kind {
+            EstimatorKind::Ransac => Estimator::Ransac(*self.ransac_for(method)),
+            EstimatorKind::Graph => Estimator::Graph(*self.graph_for(method)),
+        }
+    }
+
+    /// The report's row names: each method with each estimator, method-major.
+    pub fn row_names(&self, methods: &[EvalMethod]) -> Vec<String> {
+        methods
+            .iter()
+            .flat_map(|m| self.estimators.iter().map(|&k| row_name(&m.name, k)))
+            .collect()
+    }
+
     /// Checks every field (errors name the field).
     pub fn validate(&self) -> Result<()> {
         self.ransac
             .validate()
             .map_err(|e| Error::config("ransac", "", e.to_string()))?;
+        self.graph
+            .validate()
+            .map_err(|e| Error::config("graph", "", e.to_string()))?;
+        if let Some(g) = &self.fpfh_graph {
+            g.validate()
+                .map_err(|e| Error::config("fpfh_graph", "", e.to_string()))?;
+        }
+        if self.estimators.is_empty() {
+            return Err(Error::config(
+                "estimators",
+                "[]",
+                "evaluate at least one estimator",
+            ));
+        }
+        for (i, k) in self.estimators.iter().enumerate() {
+            if self.estimators[..i].contains(k) {
+                return Err(Error::config("estimators", k.name(), "listed twice"));
+            }
+        }
         if let Some(r) = &self.fpfh_ransac {
             r.validate()
                 .map_err(|e| Error::config("fpfh_ransac", "", e.to_string()))?;
@@ -374,27 +429,35 @@ impl EvalConfig {
     }
 }
 
+/// The report row of `method` under `kind`: the method's name for RANSAC (the reference's
+/// estimator), `NAME [graph]` for the graph estimator.
+pub fn row_name(method: &str, kind: EstimatorKind) -> String {
+    match kind {
+        EstimatorKind::Ransac => method.to_string(),
+        k => format!("{method} [{k}]"),
+    }
+}
+
 /// What [`register_pair`] produced.
 #[derive(Debug, Clone)]
 pub struct PairRegistration {
     /// The final estimate `target_from_source` (ICP's when it ran).
     pub estimate: Pose,
-    /// RANSAC's result.
-    pub ransac: Registration,
+    /// The global estimator's result (RANSAC's or the graph's).
+    pub global: Registration,
     /// ICP's result, when it ran.
     pub icp: Option<Registration>,
     /// Voxels of each cloud that entered matching (after sampling).
     pub num_matched_points: [usize; 2],
-    /// Fraction of the putative correspondences that the ground truth maps within RANSAC's
-    /// `max_correspondence_distance` (the inlier ratio RANSAC had to find), when a truth was
-    /// given.
+    /// Fraction of the putative correspondences that the ground truth maps within the
+    /// estimator's inlier threshold (the inlier ratio it had to find), when a truth was given.
     pub truth_inlier_ratio: Option<f64>,
-    /// Wall time of matching, RANSAC and ICP \[s\].
+    /// Wall time of matching, the estimator and ICP \[s\].
     pub seconds: f64,
     /// Of that, the feature-space nearest neighbours (correspondences) \[s\].
     pub matching_seconds: f64,
-    /// Of that, RANSAC \[s\].
-    pub ransac_seconds: f64,
+    /// Of that, the global estimator \[s\].
+    pub estimation_seconds: f64,
     /// Of that, ICP \[s\] (`None` without ICP).
     pub icp_seconds: Option<f64>,
 }
@@ -597,14 +660,14 @@ pub struct RegistrationFailure {
     pub truth_inlier_ratio: Option<f64>,
 }
 
-/// Matching, RANSAC (`ransac`) and optional ICP of two described scans (module docs, steps
-/// 2–4). `pair` keys the random streams; with `truth`, the correspondences' true inlier ratio
-/// is measured too.
+/// Matching, the global estimator and optional ICP of two described scans (module docs, steps
+/// 2–4), through [`apr_register::register_features`]. `pair` keys the random streams; with
+/// `truth`, the correspondences' true inlier ratio is measured too.
 pub fn register_described(
     source: &Described,
     target: &Described,
     pair: &Pair,
-    ransac: &RansacConfig,
+    estimator: &Estimator,
     cfg: &EvalConfig,
     truth: Option<&Pose>,
 ) -> std::result::Result<PairRegistration, Box<RegistrationFailure>> {
@@ -624,20 +687,24 @@ pub fn register_described(
         let (tp, tf) = pick(target, 1)?;
         let sv = FeatureView::new(&sf, source.dim)?;
         let tv = FeatureView::new(&tf, target.dim)?;
-        let mut ransac_cfg = *ransac;
-        ransac_cfg.seed = pair_key(ransac.seed, pair, 2);
-        ransac_cfg.validate()?;
+        let seed = match estimator {
+            Estimator::Ransac(r) => r.seed,
+            Estimator::Graph(_) => 0,
+        };
+        let est = estimator.with_seed(pair_key(seed, pair, 2));
+        est.validate()?;
         let t_match = Instant::now();
-        let corr = apr_register::feature_correspondences(sv, tv, &ransac_cfg)?;
+        let matches =
+            apr_register::match_with_distances(sv, tv, est.mutual_filter(), 3 * est.minimal_set())?;
         let matching_seconds = t_match.elapsed().as_secs_f64();
+        let corr = &matches.correspondences;
         num_corr = Some(corr.len());
-        truth_ratio = truth.map(|tr| {
-            truth_inlier_ratio(&sp, &tp, &corr, tr, ransac_cfg.max_correspondence_distance)
-        });
-        let t_ransac = Instant::now();
-        let ransac = apr_register::ransac_from_correspondences(&sp, &tp, &corr, &ransac_cfg)?;
-        let ransac_seconds = t_ransac.elapsed().as_secs_f64();
-        let mut estimate = ransac.target_from_source;
+        truth_ratio =
+            truth.map(|tr| truth_inlier_ratio(&sp, &tp, corr, tr, est.inlier_threshold()));
+        let t_est = Instant::now();
+        let global = est.estimate(&sp, &tp, corr, Some(&matches.distance_sq))?;
+        let estimation_seconds = t_est.elapsed().as_secs_f64();
+        let mut estimate = global.target_from_source;
         let mut icp_reg = None;
         let mut icp_seconds = None;
         if let Some(icp_cfg) = &cfg.icp {
@@ -658,13 +725,13 @@ pub fn register_described(
         }
         Ok(PairRegistration {
             estimate,
-            ransac,
+            global,
             icp: icp_reg,
             num_matched_points: [sp.len(), tp.len()],
             truth_inlier_ratio: None,
             seconds: 0.0,
             matching_seconds,
-            ransac_seconds,
+            estimation_seconds,
             icp_seconds,
         })
     };
@@ -686,25 +753,31 @@ pub fn register_described(
 
 /// [`register_described`] over heading candidates of the source ([`HeadingSearch`]): each
 /// candidate is scored by its probe ([`HeadingProbe`]: mutual feature matches of
-/// `probe_points` sampled source voxels, or the inliers of a `probe_iterations` RANSAC on
-/// `probe_points` sampled voxels per side without ICP); the `finalists` best-scored candidates
-/// (the earlier on ties) are registered with `ransac` and `cfg`, and the one with the most
-/// RANSAC inliers wins (the better-scored on ties). The probes' and the losing finalists' time is added to the
-/// result's matching, RANSAC and total times. One candidate is plain [`register_described`].
+/// `probe_points` sampled source voxels, or the inliers of the estimator (a
+/// `probe_iterations` RANSAC) on `probe_points` sampled voxels per side without ICP); the
+/// `finalists` best-scored candidates (the earlier on ties) are registered with `estimator`
+/// and `cfg`, and the one with the most inliers wins (the better-scored on ties). The probes'
+/// and the losing finalists' time is added to the result's matching, estimation and total
+/// times. One candidate is plain [`register_described`].
 pub fn register_searched(
     sources: &[Arc<Described>],
     target: &Described,
     pair: &Pair,
-    ransac: &RansacConfig,
+    estimator: &Estimator,
     cfg: &EvalConfig,
     truth: Option<&Pose>,
 ) -> std::result::Result<PairRegistration, Box<RegistrationFailure>> {
     let Some(search) = cfg.heading_search.filter(|_| sources.len() > 1) else {
-        return register_described(&sources[0], target, pair, ransac, cfg, truth);
+        return register_described(&sources[0], target, pair, estimator, cfg, truth);
     };
     let t = Instant::now();
-    let mut probe = *ransac;
-    probe.max_iterations = search.probe_iterations.min(ransac.max_iterations);
+    let probe = match *estimator {
+        Estimator::Ransac(mut r) => {
+            r.max_iterations = search.probe_iterations.min(r.max_iterations);
+            Estimator::Ransac(r)
+        }
+        g => g,
+    };
     let probe_cfg = EvalConfig {
         icp: None,
         sample_points: Some(
@@ -723,8 +796,8 @@ pub fn register_searched(
                 |(k, s)| match register_described(s, target, pair, &probe, &probe_cfg, None) {
                     Ok(r) => {
                         matching += r.matching_seconds;
-                        ransac_s += r.ransac_seconds;
-                        (r.ransac.num_inliers, k)
+                        ransac_s += r.estimation_seconds;
+                        (r.global.num_inliers, k)
                     }
                     Err(_) => (0, k),
                 },
@@ -745,13 +818,13 @@ pub fn register_searched(
     let mut best: Option<PairRegistration> = None;
     let mut first_failure: Option<Box<RegistrationFailure>> = None;
     for &(_, k) in ranked.iter().take(search.finalists.max(1)) {
-        match register_described(&sources[k], target, pair, ransac, cfg, truth) {
+        match register_described(&sources[k], target, pair, estimator, cfg, truth) {
             Ok(r) => {
                 matching += r.matching_seconds;
-                ransac_s += r.ransac_seconds;
+                ransac_s += r.estimation_seconds;
                 if best
                     .as_ref()
-                    .is_none_or(|b| r.ransac.num_inliers > b.ransac.num_inliers)
+                    .is_none_or(|b| r.global.num_inliers > b.global.num_inliers)
                 {
                     best = Some(r);
                 }
@@ -766,7 +839,7 @@ pub fn register_searched(
         Some(mut r) => {
             r.seconds = seconds;
             r.matching_seconds = matching;
-            r.ransac_seconds = ransac_s;
+            r.estimation_seconds = ransac_s;
             Ok(r)
         }
         None => {
@@ -815,7 +888,8 @@ fn mutual_matches(
     apr_register::match_features(sv, tv, true).map_or(0, |m| m.len())
 }
 
-/// Describes and registers two loose scans with `method` (`apr register --weights`).
+/// Describes and registers two loose scans with `method` and the first of
+/// `cfg.estimators` (`apr register --weights`).
 pub fn register_pair(
     method: &EvalMethod,
     source: &PointCloud,
@@ -830,8 +904,8 @@ pub fn register_pair(
         t0: 0,
         t1: 1,
     };
-    let r = register_described(&s, &t, &pair, cfg.ransac_for(method), cfg, None)
-        .map_err(|f| f.error)?;
+    let estimator = cfg.estimator_for(method, cfg.estimators[0]);
+    let r = register_described(&s, &t, &pair, &estimator, cfg, None).map_err(|f| f.error)?;
     Ok((s, t, r))
 }
 
@@ -912,7 +986,16 @@ pub fn evaluate_from(
             ));
         }
     }
-    let names: Vec<String> = methods.iter().map(|m| m.name.clone()).collect();
+    let names = cfg.row_names(methods);
+    for (i, n) in names.iter().enumerate() {
+        if names[..i].contains(n) {
+            return Err(Error::config(
+                "methods",
+                n,
+                "two report rows have this name; the tables need distinct names",
+            ));
+        }
+    }
     observer.on_start(pairs.len(), &names);
 
     let mut last_use: HashMap<FrameKey, usize> = HashMap::new();
@@ -930,9 +1013,9 @@ pub fn evaluate_from(
 
     let reusable = |i: usize, pair: &Pair| {
         done.get(&i).filter(|rs| {
-            rs.len() == methods.len()
-                && rs.iter().zip(methods).all(|(r, m)| {
-                    r.method == m.name
+            rs.len() == names.len()
+                && rs.iter().zip(&names).all(|(r, name)| {
+                    r.method == *name
                         && r.sequence == pair.sequence
                         && r.t0 == pair.t0
                         && r.t1 == pair.t1
@@ -955,12 +1038,22 @@ pub fn evaluate_from(
             (pair.sequence.clone(), pair.t1),
         ];
         for (m, method) in methods.iter().enumerate() {
-            let record = match &truth {
+            // One record per estimator: failures before registration are copied to each row.
+            let per_row = |r: PairRecord| -> Vec<PairRecord> {
+                cfg.estimators
+                    .iter()
+                    .map(|&k| PairRecord {
+                        method: row_name(&method.name, k),
+                        ..r.clone()
+                    })
+                    .collect()
+            };
+            let rows: Vec<PairRecord> = match &truth {
                 Err(msg) => {
                     let mut r =
                         PairRecord::failed(&method.name, pair, None, PairStatus::LoadFailed);
                     r.message = Some(format!("ground truth: {msg}"));
-                    r
+                    per_row(r)
                 }
                 Ok(truth) => {
                     let mut features_s = 0.0;
@@ -1002,7 +1095,7 @@ pub fn evaluate_from(
                             r.message = Some(msg);
                             r.features_s = features_s;
                             r.frames_described = frames_described;
-                            r
+                            per_row(r)
                         }
                         (Ok(s), Ok(t)) => {
                             let mut r = PairRecord::failed(
@@ -1057,46 +1150,59 @@ pub fn evaluate_from(
                             }
                             r.features_s = features_s;
                             r.frames_described = frames_described;
-                            match register_searched(
-                                &sources,
-                                &t,
-                                pair,
-                                cfg.ransac_for(method),
-                                cfg,
-                                Some(truth),
-                            ) {
-                                Err(f) => {
-                                    r.message = Some(f.error.to_string());
-                                    r.registration_s = f.seconds;
-                                    r.num_correspondences = f.num_correspondences;
-                                    r.truth_inlier_ratio = f.truth_inlier_ratio;
+                            let base = r;
+                            let mut rows = Vec::with_capacity(cfg.estimators.len());
+                            for &kind in &cfg.estimators {
+                                let mut r = PairRecord {
+                                    method: row_name(&method.name, kind),
+                                    ..base.clone()
+                                };
+                                let estimator = cfg.estimator_for(method, kind);
+                                match register_searched(
+                                    &sources,
+                                    &t,
+                                    pair,
+                                    &estimator,
+                                    cfg,
+                                    Some(truth),
+                                ) {
+                                    Err(f) => {
+                                        r.message = Some(f.error.to_string());
+                                        r.registration_s = f.seconds;
+                                        r.num_correspondences = f.num_correspondences;
+                                        r.truth_inlier_ratio = f.truth_inlier_ratio;
+                                    }
+                                    Ok(reg) => {
+                                        let e = apr_register::pose_error(&reg.estimate, truth);
+                                        r.status = PairStatus::Registered;
+                                        r.rre_deg = Some(e.rre_deg);
+                                        r.rte_m = Some(e.rte_m);
+                                        r.loose = SuccessCriterion::LOOSE.accepts(&e);
+                                        r.normal = SuccessCriterion::NORMAL.accepts(&e);
+                                        r.strict = SuccessCriterion::STRICT.accepts(&e);
+                                        r.num_correspondences =
+                                            Some(reg.global.num_correspondences);
+                                        r.num_inliers = Some(reg.global.num_inliers);
+                                        r.ransac_iterations = Some(reg.global.num_iterations);
+                                        r.truth_inlier_ratio = reg.truth_inlier_ratio;
+                                        r.registration_s = reg.seconds;
+                                        r.matching_s = Some(reg.matching_seconds);
+                                        r.ransac_s = Some(reg.estimation_seconds);
+                                        r.icp_s = reg.icp_seconds;
+                                        r.estimate = Some(apr_cloud::pose_to_rows(&reg.estimate));
+                                    }
                                 }
-                                Ok(reg) => {
-                                    let e = apr_register::pose_error(&reg.estimate, truth);
-                                    r.status = PairStatus::Registered;
-                                    r.rre_deg = Some(e.rre_deg);
-                                    r.rte_m = Some(e.rte_m);
-                                    r.loose = SuccessCriterion::LOOSE.accepts(&e);
-                                    r.normal = SuccessCriterion::NORMAL.accepts(&e);
-                                    r.strict = SuccessCriterion::STRICT.accepts(&e);
-                                    r.num_correspondences = Some(reg.ransac.num_correspondences);
-                                    r.num_inliers = Some(reg.ransac.num_inliers);
-                                    r.ransac_iterations = Some(reg.ransac.num_iterations);
-                                    r.truth_inlier_ratio = reg.truth_inlier_ratio;
-                                    r.registration_s = reg.seconds;
-                                    r.matching_s = Some(reg.matching_seconds);
-                                    r.ransac_s = Some(reg.ransac_seconds);
-                                    r.icp_s = reg.icp_seconds;
-                                    r.estimate = Some(apr_cloud::pose_to_rows(&reg.estimate));
-                                }
+                                rows.push(r);
                             }
-                            r
+                            rows
                         }
                     }
                 }
             };
-            observer.on_record(&record);
-            records.push(record);
+            for record in rows {
+                observer.on_record(&record);
+                records.push(record);
+            }
         }
         observer.on_pair_done(i, &records[first_record..]);
         for key in &keys {

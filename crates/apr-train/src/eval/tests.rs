@@ -666,7 +666,7 @@ fn heading_search_registers_the_candidate_that_matches() {
         &[wrong.clone(), right.clone()],
         &target,
         &p,
-        &cfg.ransac,
+        &Estimator::Ransac(cfg.ransac),
         &cfg,
         None,
     );
@@ -693,15 +693,22 @@ fn heading_search_registers_the_candidate_that_matches() {
             vec![wrong.clone(), right.clone()],
             vec![right.clone(), wrong.clone()],
         ] {
-            let r =
-                register_searched(&sources, &target, &p, &cfg.ransac, &cfg, Some(&truth)).unwrap();
+            let r = register_searched(
+                &sources,
+                &target,
+                &p,
+                &Estimator::Ransac(cfg.ransac),
+                &cfg,
+                Some(&truth),
+            )
+            .unwrap();
             assert!(
                 ok(&r),
                 "{finalists} finalists, {probe:?}: {:?}",
                 apr_register::pose_error(&r.estimate, &truth)
             );
             assert!(r.truth_inlier_ratio.unwrap() > 0.9);
-            assert!(r.seconds >= r.matching_seconds + r.ransac_seconds);
+            assert!(r.seconds >= r.matching_seconds + r.estimation_seconds);
         }
     }
     // Bad settings are named.
