@@ -363,8 +363,19 @@ fn top_k(mut items: Vec<(usize, f64)>, k: usize) -> Vec<usize> {
     items.into_iter().map(|(i, _)| i).collect()
 }
 
+/// What one seed gave.
+#[derive(Debug, Clone, Copy)]
+enum SeedOutcome {
+    /// A weighted fit of its consensus set.
+    Pose(Pose),
+    /// Fewer than 3 correspondences compatible with it.
+    Isolated,
+    /// A consensus set whose fit leaves the rotation undetermined (collinear points).
+    Degenerate,
+}
+
 /// One seed's hypothesis (module docs, step 3–4): the consensus set and its weighted fit.
-fn seed_hypothesis(g: &Graph, seed: usize, cfg: &GraphConfig) -> Option<Pose> {
+fn seed_hypothesis(g: &Graph, seed: usize, cfg: &GraphConfig) -> SeedOutcome {
     let row = g.row(seed);
     // SC²(seed, j) over the seed's neighbours; the seed itself leads (it shares every one).
     let mut cands: Vec<(usize, f64)> = vec![(seed, f64::INFINITY)];
@@ -378,7 +389,7 @@ fn seed_hypothesis(g: &Graph, seed: usize, cfg: &GraphConfig) -> Option<Pose> {
         cands.push((j, shared as f64));
     }
     if cands.len() < 3 {
-        return None;
+        return SeedOutcome::Isolated;
     }
     let first = top_k(cands, cfg.k1);
     // Local hard compatibility and SC² inside the first-stage set.
@@ -412,9 +423,6 @@ fn seed_hypothesis(g: &Graph, seed: usize, cfg: &GraphConfig) -> Option<Pose> {
         .collect();
     let second = top_k(second_keys, cfg.k2);
     let m = second.len();
-    if m < 3 {
-        return None;
-    }
     let mut sc2 = vec![0.0; m * m];
     for a in 0..m {
         for b in 0..m {
@@ -431,7 +439,10 @@ fn seed_hypothesis(g: &Graph, seed: usize, cfg: &GraphConfig) -> Option<Pose> {
         let i = first[b];
         acc.add(&g.source(i), &g.target(i), weights[a].max(0.0));
     }
-    acc.solve(false).ok().map(|s| s.target_from_source)
+    match acc.solve(false) {
+        Ok(s) => SeedOutcome::Pose(s.target_from_source),
+        Err(_) => SeedOutcome::Degenerate,
+    }
 }
 
 /// The correspondence-graph estimator (module docs) over putative correspondences.
@@ -505,9 +516,16 @@ pub fn graph_from_correspondences(
     let num_seeds = ((k as f64 * cfg.seed_ratio).ceil() as usize).max(1);
     let seeds = top_k(local_max, num_seeds);
 
-    let hypotheses: Vec<Option<Pose>> = seeds
+    let outcomes: Vec<SeedOutcome> = seeds
         .par_iter()
         .map(|&s| seed_hypothesis(&g, s, cfg))
+        .collect();
+    let hypotheses: Vec<Option<Pose>> = outcomes
+        .iter()
+        .map(|o| match o {
+            SeedOutcome::Pose(p) => Some(*p),
+            _ => None,
+        })
         .collect();
     let scorer = Scorer {
         src: source,
@@ -528,6 +546,15 @@ pub fn graph_from_correspondences(
     }
     let num_hypotheses = seeds.len();
     let Some((mut pose, mut best_score)) = best else {
+        if outcomes
+            .iter()
+            .any(|o| matches!(o, SeedOutcome::Degenerate))
+        {
+            return Err(Error::Degenerate {
+                reason: "every consensus set of the graph estimator is collinear: the rotation \
+                         about their line is undetermined",
+            });
+        }
         return Err(Error::Unsupported {
             estimator: "the graph estimator",
             num_inliers: 0,
