@@ -289,7 +289,11 @@ fn eval_exports_pairs_for_the_peers_and_times_each_stage() {
         .iter()
         .find(|t| t.heading.starts_with("Time per pair"))
         .expect("timing table");
-    for column in ["Descriptors, 2 frames (ms)", "Matching (ms)", "RANSAC (ms)"] {
+    for column in [
+        "Descriptors, 2 frames (ms)",
+        "Matching (ms)",
+        "Estimator (ms)",
+    ] {
         let v: f64 = timing.cell("FPFH", column).unwrap().parse().unwrap();
         assert!(v >= 0.0, "{column}: {v}");
     }

@@ -2,7 +2,8 @@
 //! gets in `benches/peer_teaser.py`: for every pair of a folder in the peers' layout (`apr eval
 //! --export-pairs DIR` writes it: `DIR/pairs.txt`, `DIR/NAME/{source.bin, target.bin,
 //! gt.txt}`), FPFH at 0.3 m voxels (the FPFH baseline's normals and radii), mutual matching,
-//! then the graph estimator and RANSAC (the FPFH baseline, seed 0), no ICP. Writes the
+//! then the graph estimator (with and without the ground weighting) and RANSAC (the FPFH
+//! baseline, seed 0), no ICP. Writes the
 //! correspondences as `DIR/NAME/corr.bin` (little-endian f32, one row `sx sy sz tx ty tz` per
 //! correspondence) and the results as `DIR/apr_estimators.json`.
 //!
@@ -42,6 +43,13 @@ fn run(dir: &Path) -> Result<(), String> {
         .map_err(|e| format!("{}: {e}", dir.join("pairs.txt").display()))?;
     let estimators = [
         ("graph", Estimator::Graph(GraphConfig::fpfh())),
+        (
+            "graph_unweighted",
+            Estimator::Graph(GraphConfig {
+                ground: None,
+                ..GraphConfig::fpfh()
+            }),
+        ),
         ("ransac", Estimator::Ransac(RansacConfig::fpfh_baseline())),
     ];
     let mut rows = Vec::new();

@@ -40,6 +40,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result, check_points, check_positive};
+use crate::ground::{GroundConfig, ground_mask};
 use crate::matching::Correspondence;
 use crate::result::Registration;
 use crate::rigid::Moments;
@@ -87,6 +88,10 @@ pub struct GraphConfig {
     /// Keep only mutual nearest neighbours when matching features
     /// ([`crate::register_features`]). Default false.
     pub mutual_filter: bool,
+    /// Weigh down correspondences between two ground points in the seed scores, the
+    /// hypothesis scores and the refinement ([`crate::GroundConfig`]; the points must be in
+    /// z-up sensor frames); `None` treats every correspondence alike. Default on (weight 0.2).
+    pub ground: Option<GroundConfig>,
 }
 
 impl Default for GraphConfig {
@@ -103,6 +108,7 @@ impl Default for GraphConfig {
             refine_iterations: 20,
             scoring: GraphScoring::Truncated,
             mutual_filter: false,
+            ground: Some(GroundConfig::default()),
         }
     }
 }
@@ -145,6 +151,9 @@ impl GraphConfig {
                 self.k2,
                 "must be at least 3 and at most k1",
             ));
+        }
+        if let Some(g) = &self.ground {
+            g.validate()?;
         }
         if self.power_iterations == 0 {
             return Err(Error::invalid("power_iterations", 0, "must be at least 1"));
@@ -196,19 +205,31 @@ impl Graph {
                 || (vec![0f32; k], vec![0f32; k]),
                 |(diff, ds2), i| {
                     row_differences(&s, &t, i, diff, ds2);
+                    // Pack `diff < τ_c` 64 at a time (branch-free), then visit the set bits.
                     let mut bits = vec![0u64; words];
+                    for (w, word) in bits.iter_mut().enumerate() {
+                        let lo = w * 64;
+                        let chunk = &diff[lo..(lo + 64).min(k)];
+                        let mut b = 0u64;
+                        for (bit, &d) in chunk.iter().enumerate() {
+                            b |= ((d < tau) as u64) << bit;
+                        }
+                        *word = b;
+                    }
+                    bits[i / 64] &= !(1u64 << (i % 64));
                     let mut soft = Vec::new();
                     let mut near = Vec::new();
-                    for j in 0..k {
-                        if j == i {
-                            continue;
-                        }
-                        let d = diff[j];
-                        if d < tau {
-                            bits[j / 64] |= 1 << (j % 64);
+                    for (w, &word) in bits.iter().enumerate() {
+                        let mut b = word;
+                        while b != 0 {
+                            let j = w * 64 + b.trailing_zeros() as usize;
+                            b &= b - 1;
+                            let d = diff[j];
                             soft.push((j as u32, 1.0 - d * d / tau2));
                         }
-                        if ds2[j] < nms2 {
+                    }
+                    for (j, &d2) in ds2.iter().enumerate() {
+                        if d2 < nms2 && j != i {
                             near.push(j as u32);
                         }
                     }
@@ -312,6 +333,100 @@ struct Scorer<'a> {
     corr: &'a [Correspondence],
     tau2: f64,
     scoring: GraphScoring,
+    /// Endpoints of every correspondence: source x, y, z, target x, y, z.
+    soa: [Vec<f32>; 6],
+    /// Weight of every correspondence in the score (ground: `GroundConfig::weight`).
+    weights: Vec<f32>,
+    avx2: bool,
+}
+
+impl<'a> Scorer<'a> {
+    fn new(
+        src: &'a [[f32; 3]],
+        tgt: &'a [[f32; 3]],
+        corr: &'a [Correspondence],
+        tau: f64,
+        scoring: GraphScoring,
+        weights: Vec<f32>,
+    ) -> Self {
+        let col = |from_source: bool, k: usize| -> Vec<f32> {
+            corr.iter()
+                .map(|c| {
+                    if from_source {
+                        src[c.source as usize][k]
+                    } else {
+                        tgt[c.target as usize][k]
+                    }
+                })
+                .collect()
+        };
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::arch::is_x86_feature_detected!("avx2");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        Scorer {
+            src,
+            tgt,
+            corr,
+            tau2: tau * tau,
+            scoring,
+            soa: [
+                col(true, 0),
+                col(true, 1),
+                col(true, 2),
+                col(false, 0),
+                col(false, 1),
+                col(false, 2),
+            ],
+            weights,
+            avx2,
+        }
+    }
+}
+
+/// `Σ max(0, 1 − r²/τ²)` (or the count of `r² < τ²`) of the pose rows `m` over `soa`.
+#[inline(always)]
+fn score_soa(
+    soa: &[Vec<f32>; 6],
+    weights: &[f32],
+    m: &[f32; 12],
+    tau2: f32,
+    truncated: bool,
+) -> f64 {
+    let n = soa[0].len();
+    let weights = &weights[..n];
+    let (sx, sy, sz) = (&soa[0][..n], &soa[1][..n], &soa[2][..n]);
+    let (tx, ty, tz) = (&soa[3][..n], &soa[4][..n], &soa[5][..n]);
+    let inv = 1.0 / tau2;
+    // Eight partial sums in a fixed order: vectorisable, and the same on every run.
+    let mut acc = [0f32; 8];
+    for k in 0..n {
+        let dx = m[0] * sx[k] + m[1] * sy[k] + m[2] * sz[k] + m[3] - tx[k];
+        let dy = m[4] * sx[k] + m[5] * sy[k] + m[6] * sz[k] + m[7] - ty[k];
+        let dz = m[8] * sx[k] + m[9] * sy[k] + m[10] * sz[k] + m[11] - tz[k];
+        let d2 = dx * dx + dy * dy + dz * dz;
+        let w = if truncated {
+            (1.0 - d2 * inv).max(0.0)
+        } else if d2 < tau2 {
+            1.0
+        } else {
+            0.0
+        };
+        acc[k % 8] += w * weights[k];
+    }
+    acc.iter().map(|&a| a as f64).sum()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn score_avx2(
+    soa: &[Vec<f32>; 6],
+    weights: &[f32],
+    m: &[f32; 12],
+    tau2: f32,
+    truncated: bool,
+) -> f64 {
+    score_soa(soa, weights, m, tau2, truncated)
 }
 
 impl Scorer<'_> {
@@ -322,18 +437,20 @@ impl Scorer<'_> {
         (p.coords - Vector3::new(b[0] as f64, b[1] as f64, b[2] as f64)).norm_squared()
     }
 
+    /// The score of a pose (module docs), over the structure-of-arrays endpoints in `f32`
+    /// (vectorised; the same for every thread count).
     fn score(&self, pose: &Pose) -> f64 {
-        let mut total = 0.0;
-        for c in self.corr {
-            let r2 = self.residual_sq(pose, c);
-            if r2 < self.tau2 {
-                total += match self.scoring {
-                    GraphScoring::Truncated => 1.0 - r2 / self.tau2,
-                    GraphScoring::Count => 1.0,
-                };
-            }
+        let h = pose.to_homogeneous();
+        let m: [f32; 12] = std::array::from_fn(|k| h[(k / 4, k % 4)] as f32);
+        let truncated = self.scoring == GraphScoring::Truncated;
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is true only when the CPU reported AVX2 at run time.
+            return unsafe {
+                score_avx2(&self.soa, &self.weights, &m, self.tau2 as f32, truncated)
+            };
         }
-        total
+        score_soa(&self.soa, &self.weights, &m, self.tau2 as f32, truncated)
     }
 
     /// (inliers, RMSE over them \[m\]).
@@ -500,14 +617,34 @@ pub fn graph_from_correspondences(
         .iter()
         .map(|&i| target[correspondences[i].target as usize])
         .collect();
+    // Ground-to-ground correspondences weigh less (crate::ground's module docs).
+    let weights: Vec<f32> = match &cfg.ground {
+        None => vec![1.0; n],
+        Some(gc) => {
+            let gs = ground_mask(source, gc.cell_size, gc.height);
+            let gt = ground_mask(target, gc.cell_size, gc.height);
+            correspondences
+                .iter()
+                .map(|c| {
+                    if gs[c.source as usize] && gt[c.target as usize] {
+                        gc.weight as f32
+                    } else {
+                        1.0
+                    }
+                })
+                .collect()
+        }
+    };
     let g = Graph::build(&sp, &tp, cfg);
+    let w_graph: Vec<f64> = chosen.iter().map(|&i| weights[i] as f64).collect();
 
     // Seeds: spectral scores, non-maximum suppression in the source cloud.
     let score = leading_eigenvector(k, cfg.power_iterations, |v, i| {
-        g.soft[i]
-            .iter()
-            .map(|&(j, w)| w as f64 * v[j as usize])
-            .sum()
+        w_graph[i]
+            * g.soft[i]
+                .iter()
+                .map(|&(j, w)| w as f64 * w_graph[j as usize] * v[j as usize])
+                .sum::<f64>()
     });
     let local_max: Vec<(usize, f64)> = (0..k)
         .filter(|&i| g.near[i].iter().all(|&j| score[i] >= score[j as usize]))
@@ -527,13 +664,14 @@ pub fn graph_from_correspondences(
             _ => None,
         })
         .collect();
-    let scorer = Scorer {
-        src: source,
-        tgt: target,
-        corr: correspondences,
-        tau2: cfg.inlier_threshold * cfg.inlier_threshold,
-        scoring: cfg.scoring,
-    };
+    let scorer = Scorer::new(
+        source,
+        target,
+        correspondences,
+        cfg.inlier_threshold,
+        cfg.scoring,
+        weights,
+    );
     let scored: Vec<Option<(Pose, f64)>> = hypotheses
         .par_iter()
         .map(|h| h.map(|p| (p, scorer.score(&p))))
@@ -567,7 +705,7 @@ pub fn graph_from_correspondences(
     for _ in 0..cfg.refine_iterations {
         let mut acc = Moments::default();
         let mut count = 0;
-        for c in correspondences {
+        for (c, &w) in correspondences.iter().zip(&scorer.weights) {
             let r2 = scorer.residual_sq(&pose, c);
             if r2 < scorer.tau2 {
                 let a = source[c.source as usize];
@@ -575,7 +713,7 @@ pub fn graph_from_correspondences(
                 acc.add(
                     &Vector3::new(a[0] as f64, a[1] as f64, a[2] as f64),
                     &Vector3::new(b[0] as f64, b[1] as f64, b[2] as f64),
-                    1.0 / (1.0 + r2 / scorer.tau2),
+                    w as f64 / (1.0 + r2 / scorer.tau2),
                 );
                 count += 1;
             }

@@ -1,5 +1,6 @@
 //! Registration of two LiDAR scans, usable on its own: normals, FPFH, correspondences in
-//! any feature space, RANSAC, ICP, and the metrics of the APR evaluation.
+//! any feature space, two global estimators (RANSAC and a correspondence graph), ICP, and the
+//! metrics of the APR evaluation.
 //!
 //! ```no_run
 //! use apr_cloud::io::read_kitti_bin;
@@ -24,6 +25,8 @@
 //! | FPFH | [`compute_fpfh`] | Rusu et al. 2009, Open3D's `compute_fpfh_feature` |
 //! | matching | [`match_features`], [`nearest_features`], [`sample_uniform`], [`sample_weighted`] | method-spec §5.13 |
 //! | RANSAC | [`ransac_from_features`], [`ransac_from_correspondences`] | Open3D ≥ 0.12 and ≤ 0.11 semantics, method-spec §3.8 |
+//! | correspondence graph | [`graph_from_correspondences`] | TEASER++ invariants, SC²-PCR (CVPR 2022), spectral matching |
+//! | descriptors → pose | [`register_features`], [`Estimator`] | the one path of FPFH, `apr register` and `apr eval` |
 //! | ICP | [`icp`], [`evaluate_registration`] | Open3D `registration_icp`, point-to-point / plane |
 //! | metrics | [`pose_error`], [`recall`], [`SuccessCriterion`] | paper §4, method-spec §5.13 |
 //! | all of it | [`register_fpfh`] | `../shared/peers/bench_o3d_reg.py` |
@@ -41,6 +44,7 @@ mod error;
 mod estimator;
 mod features;
 mod graph;
+mod ground;
 mod icp;
 mod matching;
 mod metrics;
@@ -60,6 +64,7 @@ pub use features::{
     compute_normals, compute_normals_and_fpfh, estimate_normals,
 };
 pub use graph::{GraphConfig, GraphScoring, graph_from_correspondences};
+pub use ground::{GroundConfig, ground_mask};
 pub use icp::{IcpConfig, IcpMethod, RobustKernel, evaluate_registration, icp, icp_with_tree};
 pub use matching::{
     Correspondence, FeatureNeighbor, FeatureView, Features, match_features, nearest_features,
@@ -70,7 +75,8 @@ pub use metrics::{
     rre_deg_of_matrices, rte_m,
 };
 pub use pipeline::{
-    Downsample, FpfhRegistration, FpfhRegistrationConfig, StageTimings, register_fpfh,
+    Downsample, FpfhRegistration, FpfhRegistrationConfig, REFERENCE_SCAN_POINTS, StageTimings,
+    fpfh_voxel_for, register_fpfh,
 };
 pub use ply::{SOURCE_COLOR, TARGET_COLOR, encode_aligned_pair_ply};
 pub use ransac::{

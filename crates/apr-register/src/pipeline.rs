@@ -61,6 +61,20 @@ impl Default for FpfhRegistrationConfig {
     }
 }
 
+/// Points of the scan that the FPFH baseline's 0.3 m voxel was tuned on: an HDL-64E sweep
+/// (KITTI) holds about 120 000.
+pub const REFERENCE_SCAN_POINTS: usize = 120_000;
+
+/// The FPFH voxel for scans of `num_points` points \[m\]: the baseline's 0.3 m scaled by
+/// `√(120 000 / num_points)` (a scan with half the points per sweep covers the same street
+/// at about `1/√2` the linear density), rounded to 0.05 m and kept within [0.3, 0.6]. An
+/// HDL-64E scan (KITTI, ~120 000 points) gets 0.3 m; a 32-beam one (nuScenes HDL-32E keyframes,
+/// ~30 000 points) gets 0.6 m. Zero points give 0.6.
+pub fn fpfh_voxel_for(num_points: usize) -> f32 {
+    let v = 0.3 * (REFERENCE_SCAN_POINTS as f64 / num_points.max(1) as f64).sqrt();
+    ((v / 0.05).round() * 0.05).clamp(0.3, 0.6) as f32
+}
+
 /// Wall time of each stage (both clouds together).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimings {
@@ -166,4 +180,19 @@ pub fn register_fpfh(
         target: tgt,
         timings,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_voxel_follows_the_scan_density() {
+        assert!((fpfh_voxel_for(121_000) - 0.3).abs() < 1e-6);
+        assert!((fpfh_voxel_for(500_000) - 0.3).abs() < 1e-6);
+        assert!((fpfh_voxel_for(60_000) - 0.4).abs() < 1e-6);
+        assert!((fpfh_voxel_for(34_000) - 0.55).abs() < 1e-6);
+        assert!((fpfh_voxel_for(28_000) - 0.6).abs() < 1e-6);
+        assert!((fpfh_voxel_for(0) - 0.6).abs() < 1e-6);
+    }
 }

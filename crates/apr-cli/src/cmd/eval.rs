@@ -95,6 +95,12 @@ pub struct Args {
     /// Evaluate at most this many pairs, evenly spread over the list.
     #[arg(long)]
     pub max_pairs: Option<usize>,
+    /// FPFH's voxel edge in metres, or `auto`: 0.3 m scaled by the square root of 120 000 over
+    /// the points of the list's first source scan (an HDL-64E scan has about 120 000),
+    /// rounded to 0.05 m and kept within [0.3, 0.6] (`apr_register::fpfh_voxel_for`). Normals,
+    /// FPFH radii and FPFH's estimator thresholds follow the voxel (2 v, 5 v; 2 v, 4 v).
+    #[arg(long, default_value = "auto", value_parser = parse_voxel)]
+    pub fpfh_voxel: VoxelArg,
     /// Leave out the FPFH baseline.
     #[arg(long)]
     pub no_fpfh: bool,
@@ -177,6 +183,28 @@ pub enum HeadingProbeArg {
     Ransac,
     /// Mutual feature-space nearest neighbours between sampled source voxels and the target.
     Mutual,
+}
+
+/// A voxel edge given on the command line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum VoxelArg {
+    /// Chosen from the scans' density (`apr_register::fpfh_voxel_for`).
+    Auto,
+    /// Given \[m\].
+    Metres(f32),
+}
+
+/// A voxel edge in metres or `auto`.
+pub(crate) fn parse_voxel(s: &str) -> Result<VoxelArg, String> {
+    if s == "auto" {
+        return Ok(VoxelArg::Auto);
+    }
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(VoxelArg::Metres(v)),
+        _ => Err(format!(
+            "`{s}`: expected `auto` or a positive voxel edge in metres"
+        )),
+    }
 }
 
 pub(crate) fn parse_range(s: &str) -> Result<(f64, f64), String> {
@@ -790,7 +818,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             _ => PathBuf::from("runs/eval"),
         });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    // FPFH's voxel: given, or from the density of the list's first source scan.
+    let fpfh_voxel = match args.fpfh_voxel {
+        VoxelArg::Metres(v) => v,
+        VoxelArg::Auto if args.no_fpfh => 0.3,
+        VoxelArg::Auto => {
+            let p = &list.pairs[0];
+            let n = DatasetSource::new(&dataset)
+                .frame(&p.sequence, p.t0)
+                .map_or(apr_register::REFERENCE_SCAN_POINTS, |c| c.len());
+            apr_register::fpfh_voxel_for(n)
+        }
+    };
+    if !args.no_fpfh {
+        methods[0] = EvalMethod::fpfh_at(fpfh_voxel);
+        eprintln!("FPFH at {fpfh_voxel} m voxels");
+    }
     let settings = serde_json::json!({
+        "fpfh_voxel": (!args.no_fpfh).then_some(fpfh_voxel),
         "dataset": dataset.root(),
         "pairs": list.pairs.iter().map(|p| format!("{},{},{}", p.sequence, p.t0, p.t1)).collect::<Vec<_>>(),
         "methods": methods.iter().map(|m| m.name.clone()).collect::<Vec<_>>(),
@@ -828,6 +873,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.sample_seed = args.seed;
     cfg.sample_points = args.sample_points;
     cfg.estimators = args.estimator.clone();
+    if (fpfh_voxel - 0.3).abs() > 1e-6 {
+        cfg.scale_fpfh_estimators(fpfh_voxel);
+    }
     if args.icp {
         cfg.icp = Some(apr_register::IcpConfig::default());
     }

@@ -1,19 +1,22 @@
-//! `apr register SOURCE TARGET`: registers two scans with FPFH + RANSAC (+ ICP) through
-//! `apr-register` and prints the 4×4 `target_from_source`, the inliers, the iterations and the
-//! time of each stage; with `--gt FILE` (a 4×4 text matrix, `p_target = T · p_source`, as
-//! `../shared/peers/gen_pairs.py` writes `gt.txt`) also RRE, RTE and the verdict under each
-//! criterion; with `--out aligned.ply` both full clouds, the source aligned, coloured apart
-//! (source orange, target blue).
+//! `apr register SOURCE TARGET`: registers two scans with FPFH + a global estimator (+ ICP)
+//! through `apr-register` and prints the 4×4 `target_from_source`, the inliers, the
+//! iterations and the time of each stage; with `--gt FILE` (a 4×4 text matrix,
+//! `p_target = T · p_source`, as `../shared/peers/gen_pairs.py` writes `gt.txt`) also RRE, RTE
+//! and the verdict under each criterion; with `--out aligned.ply` both full clouds, the source
+//! aligned, coloured apart (source orange, target blue).
 //!
-//! The parameters are the project's FPFH baseline (`FpfhRegistrationConfig::default()`, the
-//! recipe of `../shared/peers/bench_o3d_reg.py`) with the voxel-dependent radii scaled to
-//! `--voxel`: normals 2 v / 30, FPFH 5 v / 100, RANSAC and ICP thresholds 2 v.
+//! The estimator is the correspondence graph by default (`--estimator ransac` runs the
+//! project's FPFH RANSAC baseline, the recipe of `../shared/peers/bench_o3d_reg.py`). The voxel
+//! follows the scans' density unless `--voxel` gives it (`apr_register::fpfh_voxel_for`), and
+//! the voxel-dependent radii scale with it: normals 2 v / 30, FPFH 5 v / 100, RANSAC and ICP
+//! thresholds 2 v, the graph's inlier threshold and NMS radius 2 v and compatibility 4 v.
 //!
 //! With `--weights CKPT` (an encoder checkpoint of `apr train`) the descriptors are the learned
 //! encoder's, computed for every voxel as in training (the checkpoint's voxel size and range;
-//! `--voxel` is ignored), and RANSAC uses the reference evaluation's settings (0.3 m,
-//! `ransac_n` 4, EdgeLength 0.9, Distance 0.3 m, no mutual filter) with `--ransac-iterations`
-//! hypotheses, exactly as one pair of `apr eval`; `--icp` refines on the voxel points.
+//! `--voxel` is ignored), and the estimator uses the reference evaluation's settings (RANSAC:
+//! 0.3 m, `ransac_n` 4, EdgeLength 0.9, Distance 0.3 m, no mutual filter, `--ransac-iterations`
+//! hypotheses; the graph: [`apr_register::GraphConfig::default`]), exactly as one pair of `apr
+//! eval`; `--icp` refines on the voxel points.
 
 use std::path::{Path, PathBuf};
 
@@ -38,9 +41,12 @@ pub struct Args {
     pub source: PathBuf,
     /// Target cloud.
     pub target: PathBuf,
-    /// Voxel edge in metres; the search radii and thresholds scale with it.
-    #[arg(long, default_value_t = 0.3)]
-    pub voxel: f32,
+    /// Voxel edge in metres, or `auto`: 0.3 m scaled by √(120 000 / points of the smaller
+    /// scan), rounded to 0.05 m, within [0.3, 0.6] (0.3 m for an HDL-64E scan, 0.6 m for a
+    /// 32-beam one; `apr_register::fpfh_voxel_for`). The search radii and thresholds scale with
+    /// it.
+    #[arg(long, default_value = "auto", value_parser = super::eval::parse_voxel)]
+    pub voxel: super::eval::VoxelArg,
     /// Hand-crafted descriptor for the correspondences (`--weights` gives learned ones instead).
     #[arg(long, value_enum, default_value_t = FeatureKind::Fpfh, conflicts_with = "weights")]
     pub features: FeatureKind,
@@ -71,7 +77,7 @@ pub struct Args {
     /// Global estimator on the feature matches: `ransac` (Open3D's RANSAC) or `graph` (the
     /// correspondence-graph estimator: pairwise length consistency, second-order
     /// compatibility, seeds grown into consensus sets).
-    #[arg(long, default_value = "ransac", value_parser = parse_estimator)]
+    #[arg(long, default_value = "graph", value_parser = parse_estimator)]
     pub estimator: EstimatorKind,
     /// RANSAC iteration cap (FPFH and learned descriptors alike).
     #[arg(long, default_value_t = 50_000)]
@@ -437,8 +443,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(w) = &args.weights {
         return run_learned(&args, w, &source, &target, truth);
     }
+    let voxel = match args.voxel {
+        super::eval::VoxelArg::Metres(v) => v,
+        super::eval::VoxelArg::Auto => apr_register::fpfh_voxel_for(source.len().min(target.len())),
+    };
     let cfg = config_for(
-        args.voxel,
+        voxel,
         args.icp,
         args.estimator,
         args.ransac_iterations,
@@ -451,7 +461,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         descriptor: "FPFH".to_string(),
         points: [source.len(), target.len()],
         voxels: [out.source.len(), out.target.len()],
-        voxel_m: args.voxel,
+        voxel_m: voxel,
         estimate: reg.target_from_source,
         global: (args.estimator, out.global),
         icp: out.icp,

@@ -10,9 +10,12 @@
 //!    same voxel points (normals 0.6 m / 30, FPFH 1.5 m / 100);
 //! 2. optionally `sample_points` voxels of each cloud are drawn (FCGF_APR `test_fcgf.py`'s
 //!    5000 random points; the default keeps every voxel, as `test_apr.py`);
-//! 3. source → target nearest neighbours in feature space and RANSAC with
+//! 3. source → target nearest neighbours in feature space and a global estimator, through
+//!    [`apr_register::register_features`]'s matching: RANSAC with
 //!    [`apr_register::RansacConfig`] (default: the reference's 0.3 m, `ransac_n` 4,
-//!    EdgeLength 0.9 + Distance 0.3 m, no mutual filter, confidence 1, 4 000 000 iterations);
+//!    EdgeLength 0.9 + Distance 0.3 m, no mutual filter, confidence 1, 4 000 000 iterations),
+//!    and/or the correspondence-graph estimator ([`apr_register::GraphConfig`]; rows
+//!    `NAME [graph]`), as [`EvalConfig::estimators`] lists;
 //! 4. optionally ICP on the voxel points (point-to-plane needs target normals, estimated with
 //!    the FPFH normal settings when the method has none);
 //! 5. RRE / RTE against the ground truth and the verdict under each named criterion.
@@ -87,6 +90,20 @@ impl Default for FpfhMethodConfig {
     }
 }
 
+impl FpfhMethodConfig {
+    /// The defaults with the voxel-dependent radii scaled to `voxel` \[m\] (normals 2 v,
+    /// FPFH 5 v, as Open3D's recipe at 0.3 m).
+    pub fn for_voxel(voxel: f32) -> Self {
+        let mut c = FpfhMethodConfig {
+            voxel_size: voxel,
+            ..FpfhMethodConfig::default()
+        };
+        c.normals.radius = 2.0 * voxel;
+        c.fpfh.radius = 5.0 * voxel;
+        c
+    }
+}
+
 /// How a method describes a scan.
 #[derive(Debug, Clone)]
 pub enum MethodKind {
@@ -128,6 +145,14 @@ impl EvalMethod {
         EvalMethod {
             name: "FPFH".to_string(),
             kind: MethodKind::Fpfh(FpfhMethodConfig::default()),
+        }
+    }
+
+    /// FPFH at `voxel` \[m\] ([`FpfhMethodConfig::for_voxel`]).
+    pub fn fpfh_at(voxel: f32) -> EvalMethod {
+        EvalMethod {
+            name: "FPFH".to_string(),
+            kind: MethodKind::Fpfh(FpfhMethodConfig::for_voxel(voxel)),
         }
     }
 
@@ -321,6 +346,22 @@ impl EvalConfig {
         }
     }
 
+    /// FPFH's estimator thresholds scaled to `voxel` \[m\]: RANSAC's inlier and Distance
+    /// thresholds 2 v, the graph's inlier threshold and NMS radius 2 v, its compatibility 4 v
+    /// (the defaults at 0.3 m). Sets `fpfh_ransac` and `fpfh_graph` when they were `None`.
+    pub fn scale_fpfh_estimators(&mut self, voxel: f32) {
+        let v = voxel as f64;
+        let mut r = self.fpfh_ransac.unwrap_or(self.ransac);
+        r.max_correspondence_distance = 2.0 * v;
+        r.distance_threshold = r.distance_threshold.map(|_| 2.0 * v);
+        self.fpfh_ransac = Some(r);
+        let mut g = self.fpfh_graph.unwrap_or(self.graph);
+        g.inlier_threshold = 2.0 * v;
+        g.compatibility_threshold = 4.0 * v;
+        g.nms_radius = 2.0 * v;
+        self.fpfh_graph = Some(g);
+    }
+
     /// The graph-estimator settings of `method`.
     pub fn graph_for(&self, method: &EvalMethod) -> &GraphConfig {
         match (&method.kind, &self.fpfh_graph) {
@@ -472,7 +513,7 @@ pub enum PairStatus {
     LoadFailed,
     /// The descriptors could not be computed (e.g. an empty scan).
     FeaturesFailed,
-    /// Matching or RANSAC failed (e.g. no hypothesis passed the checkers).
+    /// Matching or the estimator failed (e.g. no RANSAC hypothesis passed the checkers).
     RegistrationFailed,
 }
 
@@ -533,26 +574,27 @@ pub struct PairRecord {
     pub num_source_voxels: Option<usize>,
     /// Voxels of the target scan.
     pub num_target_voxels: Option<usize>,
-    /// Putative correspondences RANSAC scored.
+    /// Putative correspondences the estimator scored.
     pub num_correspondences: Option<usize>,
-    /// RANSAC inliers of the best hypothesis.
+    /// Inliers of the estimator's best hypothesis.
     pub num_inliers: Option<usize>,
-    /// RANSAC hypotheses drawn.
+    /// Hypotheses the estimator scored (RANSAC: drawn; the graph: seeds).
     pub ransac_iterations: Option<usize>,
-    /// Fraction of the putative correspondences within RANSAC's inlier threshold under the
-    /// ground truth (how many correct matches the descriptors gave RANSAC).
+    /// Fraction of the putative correspondences within the estimator's inlier threshold under
+    /// the ground truth (how many correct matches the descriptors gave it).
     pub truth_inlier_ratio: Option<f64>,
     /// Frames whose descriptors this record computed (0–2; descriptors of a frame shared with
     /// an earlier pair are reused).
     pub frames_described: usize,
     /// Wall time of those descriptors \[s\].
     pub features_s: f64,
-    /// Wall time of matching, RANSAC and ICP \[s\].
+    /// Wall time of matching, the estimator and ICP \[s\].
     pub registration_s: f64,
     /// Of that, nearest neighbours in feature space (correspondences) \[s\]; `None` when
     /// matching was not reached or failed.
     pub matching_s: Option<f64>,
-    /// Of that, RANSAC \[s\]; `None` when RANSAC was not reached or failed.
+    /// Of that, the global estimator (RANSAC or the graph) \[s\]; `None` when it was not
+    /// reached or failed.
     pub ransac_s: Option<f64>,
     /// Of that, ICP \[s\]; `None` without ICP.
     pub icp_s: Option<f64>,

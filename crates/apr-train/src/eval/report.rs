@@ -106,7 +106,7 @@ pub struct MethodSummary {
     pub num_load_failed: usize,
     /// Pairs whose descriptors failed.
     pub num_features_failed: usize,
-    /// Pairs for which matching or RANSAC failed.
+    /// Pairs for which matching or the estimator failed.
     pub num_registration_failed: usize,
     /// Table 1: loose, normal, strict.
     pub criteria: Vec<CriterionSummary>,
@@ -118,16 +118,19 @@ pub struct MethodSummary {
     pub num_unbinned_successful: usize,
     /// Mean wall time of one frame's descriptors, over the frames computed \[s\].
     pub mean_features_s: Option<f64>,
-    /// Mean wall time of matching + RANSAC (+ ICP), over the pairs that reached it \[s\].
+    /// Mean wall time of matching + the estimator (+ ICP), over the pairs that reached it
+    /// \[s\].
     pub mean_registration_s: Option<f64>,
-    /// Mean fraction of correct putative correspondences (within RANSAC's threshold under the
-    /// ground truth), over the pairs that reached matching.
+    /// Mean fraction of correct putative correspondences (within the estimator's inlier
+    /// threshold under the ground truth: RANSAC's 0.3 m or 0.6 m, the graph's 0.6 m), over the
+    /// pairs that reached matching.
     pub mean_truth_inlier_ratio: Option<f64>,
     /// Median wall time of one frame's descriptors, over the frames computed \[s\].
     pub median_features_s: Option<f64>,
     /// Median wall time of feature matching per pair, over the pairs that registered \[s\].
     pub median_matching_s: Option<f64>,
-    /// Median wall time of RANSAC per pair, over the pairs that registered \[s\].
+    /// Median wall time of the global estimator (RANSAC or the graph) per pair, over the
+    /// pairs that registered \[s\].
     pub median_ransac_s: Option<f64>,
     /// Median wall time of ICP per pair, over the pairs that ran it \[s\].
     pub median_icp_s: Option<f64>,
@@ -436,7 +439,7 @@ impl EvalReport {
     /// The failure and timing table in Markdown.
     pub fn failures_markdown(&self) -> String {
         let mut s = String::from(
-            "| Method | Registered | Load failed | Descriptors failed | RANSAC failed | \
+            "| Method | Registered | Load failed | Descriptors failed | Estimator failed | \
              Correct matches (%) | Descriptors per frame (s) | Registration per pair (s) |\n\
              |---|---:|---:|---:|---:|---:|---:|---:|\n",
         );
@@ -461,7 +464,7 @@ impl EvalReport {
     /// per-frame median), matching, RANSAC, ICP and their sum, in milliseconds.
     pub fn timing_markdown(&self) -> String {
         let mut s = String::from(
-            "| Method | Descriptors, 2 frames (ms) | Matching (ms) | RANSAC (ms) | ICP (ms) | \
+            "| Method | Descriptors, 2 frames (ms) | Matching (ms) | Estimator (ms) | ICP (ms) | \
              Total (ms) |\n|---|---:|---:|---:|---:|---:|\n",
         );
         for m in &self.methods {
@@ -501,6 +504,24 @@ impl EvalReport {
         for line in preamble {
             let _ = writeln!(s, "{line}  ");
         }
+        let describe_graph = |g: &apr_register::GraphConfig| {
+            format!(
+                "{} m inliers, {} m compatibility, at most {} correspondences, seeds {} of them \
+                 (NMS {} m), consensus {} then {}, {} scoring, mutual filter {}",
+                g.inlier_threshold,
+                g.compatibility_threshold,
+                g.max_correspondences,
+                g.seed_ratio,
+                g.nms_radius,
+                g.k1,
+                g.k2,
+                match g.scoring {
+                    apr_register::GraphScoring::Truncated => "truncated",
+                    apr_register::GraphScoring::Count => "count",
+                },
+                if g.mutual_filter { "on" } else { "off" },
+            )
+        };
         let describe = |r: &apr_register::RansacConfig| {
             format!(
                 "{} m, n = {}, EdgeLength {}, Distance {}, mutual filter {}, at most {} \
@@ -524,14 +545,25 @@ impl EvalReport {
         let _ =
             write!(
             s,
-            "\nSettings: RANSAC {}; FPFH's RANSAC {}; {}; ICP {}; heading search {}. RR counts \
-             every pair of the list: a pair that fails to load, describe or register is a \
-             failure, never dropped.\n\n",
+            "\nSettings: estimators {}; RANSAC {}; FPFH's RANSAC {}; graph {}; FPFH's graph {}; \
+             {}; ICP {}; heading search {}. RR counts every pair of the list: a pair that fails \
+             to load, describe or register is a failure, never dropped.\n\n",
+            self.config
+                .estimators
+                .iter()
+                .map(|k| k.name())
+                .collect::<Vec<_>>()
+                .join(", "),
             describe(&self.config.ransac),
             self.config
                 .fpfh_ransac
                 .as_ref()
                 .map_or("the same".to_string(), describe),
+            describe_graph(&self.config.graph),
+            self.config
+                .fpfh_graph
+                .as_ref()
+                .map_or("the same".to_string(), describe_graph),
             match self.config.sample_points {
                 None => "every voxel matched".to_string(),
                 Some(n) => format!("{n} random voxels per cloud matched"),

@@ -388,7 +388,7 @@ fn reports_parse_back_to_the_same_numbers() {
     let m = report.method("FPFH").unwrap();
     let ms = |v: f64| format!("{:.0}", v * 1e3);
     assert_eq!(
-        timing.cell("FPFH", "RANSAC (ms)"),
+        timing.cell("FPFH", "Estimator (ms)"),
         Some(ms(m.median_ransac_s.unwrap()).as_str())
     );
     assert_eq!(
