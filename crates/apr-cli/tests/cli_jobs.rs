@@ -532,8 +532,10 @@ fn a_killed_evaluation_resumes_to_the_uninterrupted_report() {
     assert_eq!(outcome_columns(&run.join("results.csv")).len(), 2);
 }
 
-/// `apr register --json` prints one JSON object with the estimate, the RANSAC summary, the
-/// stage times and, with `--gt`, the verdicts; the text output carries the same numbers.
+/// `apr register --json` prints one JSON object with the estimate, the estimator's summary,
+/// the stage times and, with `--gt`, the verdicts; the text output carries the same numbers.
+/// The defaults are the graph estimator at the voxel that the scans' density gives;
+/// `--estimator ransac --voxel 0.3` is the RANSAC baseline.
 #[test]
 fn register_prints_json_for_scripts() {
     let data = dataset().join("data/sequences/00/velodyne");
@@ -541,39 +543,69 @@ fn register_prints_json_for_scripts() {
     let dir = tempfile::tempdir().unwrap();
     let gt = dir.path().join("gt.txt");
     std::fs::write(&gt, "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
-    let out = apr()
-        .arg("register")
-        .arg(&a)
-        .arg(&a)
-        .arg("--gt")
-        .arg(&gt)
-        .arg("--json")
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", text(&out.stderr));
-    let stdout = text(&out.stdout);
-    assert_eq!(stdout.lines().count(), 1, "{stdout}");
-    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
-    assert_eq!(v["descriptor"], "FPFH");
-    assert_eq!(v["voxel_m"], 0.3);
-    let t = &v["target_from_source"];
-    for r in 0..3 {
-        assert!(t[r][3].as_f64().unwrap().abs() < 0.1, "{t}");
+    let run = |extra: &[&str]| -> serde_json::Value {
+        let out = apr()
+            .arg("register")
+            .arg(&a)
+            .arg(&a)
+            .arg("--gt")
+            .arg(&gt)
+            .arg("--json")
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let stdout = text(&out.stdout);
+        assert_eq!(stdout.lines().count(), 1, "{stdout}");
+        serde_json::from_str(&stdout).unwrap()
+    };
+    for (extra, key, stage) in [
+        (&[][..], "graph", "graph"),
+        (
+            &["--estimator", "ransac", "--voxel", "0.3"][..],
+            "ransac",
+            "RANSAC",
+        ),
+    ] {
+        let v = run(extra);
+        assert_eq!(v["descriptor"], "FPFH");
+        assert_eq!(v["estimator"], key);
+        let points = v["points"][0].as_u64().unwrap() as usize;
+        let voxel = if extra.is_empty() {
+            apr_register::fpfh_voxel_for(points) as f64
+        } else {
+            0.3
+        };
+        assert!(
+            (v["voxel_m"].as_f64().unwrap() - voxel).abs() < 1e-6,
+            "{} for {points} points",
+            v["voxel_m"]
+        );
+        let t = &v["target_from_source"];
+        for r in 0..3 {
+            assert!(t[r][3].as_f64().unwrap().abs() < 0.1, "{t}");
+        }
+        assert!(v[key]["inliers"].as_u64().unwrap() > 0, "{v}");
+        assert!(v["time_ms"]["total"].as_f64().unwrap() > 0.0);
+        assert_eq!(v["verdicts"][0]["stage"], stage);
+        assert_eq!(v["verdicts"][0]["normal"], true);
+        let out = apr()
+            .arg("register")
+            .arg(&a)
+            .arg(&a)
+            .args(extra)
+            .output()
+            .unwrap();
+        let text_out = text(&out.stdout);
+        assert!(text_out.contains("target_from_source ="), "{text_out}");
+        assert!(
+            text_out.contains(&format!(
+                "{stage}: {} / {} inliers",
+                v[key]["inliers"], v[key]["correspondences"]
+            )),
+            "{text_out}"
+        );
     }
-    assert!(v["ransac"]["inliers"].as_u64().unwrap() > 0);
-    assert!(v["time_ms"]["total"].as_f64().unwrap() > 0.0);
-    assert_eq!(v["verdicts"][0]["stage"], "RANSAC");
-    assert_eq!(v["verdicts"][0]["normal"], true);
-    let out = apr().arg("register").arg(&a).arg(&a).output().unwrap();
-    let text_out = text(&out.stdout);
-    assert!(text_out.contains("target_from_source ="), "{text_out}");
-    assert!(
-        text_out.contains(&format!(
-            "{} / {} inliers",
-            v["ransac"]["inliers"], v["ransac"]["correspondences"]
-        )),
-        "{text_out}"
-    );
 }
 
 /// `apr register --gt-poses` takes the ground truth from a poses file (+ calib): the verdicts
@@ -652,4 +684,45 @@ fn register_takes_the_truth_from_a_poses_file() {
         err.contains("frame 999 has no pose") && err.contains("00.txt"),
         "{err}"
     );
+}
+
+/// One pair of `apr register` is one pair of `apr eval`: FPFH of the same voxels, the same
+/// matching and the same (deterministic) graph estimator give the same estimate.
+#[test]
+fn register_and_eval_take_one_path() {
+    let data = dataset().join("data");
+    let scans = data.join("sequences/00/velodyne");
+    let dir = tempfile::tempdir().unwrap();
+    let list = dir.path().join("pairs.csv");
+    std::fs::write(&list, "sequence,t0,t1\n00,10,14\n").unwrap();
+    let out = eval(&list, &data, &dir.path().join("eval"))
+        .args(["--estimator", "graph", "--fpfh-voxel", "0.5"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("eval/report.json")).unwrap(),
+    )
+    .unwrap();
+    let record = &report["records"][0];
+    assert_eq!(record["method"], "FPFH [graph]");
+    let out = apr()
+        .arg("register")
+        .arg(scans.join("000010.bin"))
+        .arg(scans.join("000014.bin"))
+        .args(["--voxel", "0.5", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(&text(&out.stdout)).unwrap();
+    for r in 0..3 {
+        for c in 0..4 {
+            let (a, b) = (
+                record["estimate"][r][c].as_f64().unwrap(),
+                v["target_from_source"][r][c].as_f64().unwrap(),
+            );
+            assert!((a - b).abs() < 1e-9, "[{r}][{c}]: eval {a} vs register {b}");
+        }
+    }
+    assert_eq!(v["graph"]["inliers"], record["num_inliers"]);
 }

@@ -66,14 +66,16 @@ def main():
               f"{100 * row['truth_inlier_ratio']:.1f} % correct): "
               + "; ".join(f"{k} {row[k].get('rre_deg', float('nan')):.2f} deg "
                           f"{row[k].get('rte_m', float('nan')):.2f} m {row[k]['ms']:.0f} ms"
-                          for k in ("graph", "graph_unweighted", "ransac", "teaser") if k in row),
+                          for k in ("graph", "graph_unweighted", "ransac", "ransac_ground", "teaser")
+                          if k in row),
               file=sys.stderr)
     with open(os.path.join(args.dir, "estimators.json"), "w") as f:
         json.dump(rows, f, indent=1)
 
     bins = [(5, 10), (10, 20), (20, 30), (30, 40), (40, 50)]
     names = {"graph": "apr graph", "graph_unweighted": "apr graph, ground not weighed down",
-             "ransac": "apr RANSAC (50k, conf. 0.999)", "teaser": "TEASER++"}
+             "ransac": "apr RANSAC (50k, conf. 0.999)",
+             "ransac_ground": "apr RANSAC, ground weighed down", "teaser": "TEASER++"}
     names = {k: v for k, v in names.items() if k in rows[0]}
 
     def ok(r):

@@ -2,8 +2,8 @@
 //! gets in `benches/peer_teaser.py`: for every pair of a folder in the peers' layout (`apr eval
 //! --export-pairs DIR` writes it: `DIR/pairs.txt`, `DIR/NAME/{source.bin, target.bin,
 //! gt.txt}`), FPFH at 0.3 m voxels (the FPFH baseline's normals and radii), mutual matching,
-//! then the graph estimator (with and without the ground weighting) and RANSAC (the FPFH
-//! baseline, seed 0), no ICP. Writes the
+//! then the graph estimator and RANSAC (the FPFH baseline, seed 0), each with and without the
+//! ground weighting, no ICP. Writes the
 //! correspondences as `DIR/NAME/corr.bin` (little-endian f32, one row `sx sy sz tx ty tz` per
 //! correspondence) and the results as `DIR/apr_estimators.json`.
 //!
@@ -17,8 +17,8 @@ use std::time::Instant;
 
 use apr_cloud::{Pose, voxel};
 use apr_register::{
-    Estimator, FpfhConfig, GraphConfig, NormalConfig, RansacConfig, compute_normals_and_fpfh,
-    match_with_distances, pose_error,
+    Estimator, FpfhConfig, GraphConfig, GroundConfig, NormalConfig, RansacConfig,
+    compute_normals_and_fpfh, match_with_distances, pose_error,
 };
 
 fn read_matrix(path: &Path) -> Result<Pose, String> {
@@ -51,6 +51,13 @@ fn run(dir: &Path) -> Result<(), String> {
             }),
         ),
         ("ransac", Estimator::Ransac(RansacConfig::fpfh_baseline())),
+        (
+            "ransac_ground",
+            Estimator::Ransac(RansacConfig {
+                ground: Some(GroundConfig::default()),
+                ..RansacConfig::fpfh_baseline()
+            }),
+        ),
     ];
     let mut rows = Vec::new();
     for name in list.lines().map(str::trim).filter(|l| !l.is_empty()) {

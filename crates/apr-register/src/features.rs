@@ -5,11 +5,16 @@
 //! neighbourhood (at most `max_nn` points within `radius`, the point included, as Open3D's
 //! `KDTreeSearchParamHybrid`); the normal is the eigenvector of the smallest eigenvalue
 //! (closed form, as Open3D's `FastEigen3x3`). With fewer than 3 neighbours the normal is
-//! `(0, 0, 1)`, as in Open3D. Open3D leaves the sign to its eigen-solver, and so does the
-//! default here ([`NormalOrientation::Unoriented`]); [`NormalOrientation::TowardsViewpoint`]
-//! flips each normal to face a viewpoint (PCL's convention). Measured on the peers' synthetic
-//! pairs, facing the sensor *halves* the fraction of correct mutual FPFH matches (s00_d10:
-//! 0.93 % against 1.99 % unoriented; docs/RESULTS.md), so it is not the default.
+//! `(0, 0, 1)`, as in Open3D. The sign is a convention, and FPFH's angles depend on it:
+//! - [`NormalOrientation::Unoriented`] keeps the eigen-solver's sign (Open3D). It follows the
+//!   rows of the covariance, so it flips when a scan turns about its sensor: on real KITTI,
+//!   turning every scan by a random heading drops the share of correct mutual FPFH matches
+//!   from 5.6 % to 2.8–3.3 %, and FPFH + RANSAC from 19/19 to 10–12/19 pairs at [5, 10] m.
+//! - [`NormalOrientation::TowardsViewpoint`] faces the sensor (PCL). Invariant, but a pole or
+//!   a thin object seen from two sides gets opposite normals: 4.6–4.8 % correct matches.
+//! - [`NormalOrientation::Upward`] (the default) signs every normal with `|n_z| ≥ 0.3` upwards
+//!   and faces the sensor with the rest (walls, which two cars on one street see from the
+//!   same side): 5.0–5.4 % whatever the heading (docs/RESULTS.md, "Heading invariance").
 //!
 //! **FPFH** ([`compute_fpfh`]): 33 bins = 3 × 11 for the angles (α, φ, θ) of the Darboux
 //! frame of each point pair. SPFH(p) is the histogram over p's neighbours (the point itself
@@ -38,7 +43,27 @@ pub enum NormalOrientation {
         viewpoint: [f32; 3],
     },
     /// Keep the eigen-solver's sign (Open3D's behaviour when a cloud has no prior normals).
+    /// Not invariant to rotation: the sign follows the covariance's rows, so it flips when the
+    /// scan turns about its sensor.
     Unoriented,
+    /// Normals with `|n_z| ≥ min_vertical` point up (`n_z > 0`); the others (walls, poles)
+    /// face `viewpoint`. Invariant to turns about the vertical axis, and on the same side for
+    /// two sensors on one street (the default; docs/RESULTS.md "Heading invariance").
+    Upward {
+        /// The viewpoint \[m\], in the cloud's frame (a LiDAR scan's: the origin).
+        viewpoint: [f32; 3],
+        /// Smallest `|n_z|` [0–1] of a normal signed upwards. Default 0.3.
+        min_vertical: f32,
+    },
+}
+
+impl NormalOrientation {
+    /// [`NormalOrientation::Upward`] for a scan in its sensor frame: viewpoint at the origin,
+    /// `min_vertical` 0.3.
+    pub const UPWARD: NormalOrientation = NormalOrientation::Upward {
+        viewpoint: [0.0; 3],
+        min_vertical: 0.3,
+    };
 }
 
 /// Normal estimation parameters.
@@ -50,8 +75,9 @@ pub struct NormalConfig {
     pub radius: f32,
     /// At most this many nearest neighbours within `radius` \[count\]. Default 30 (same source).
     pub max_nn: usize,
-    /// Sign convention. Default: unoriented (the eigen-solver's sign, as Open3D), which gave
-    /// twice the correct FPFH matches of sensor-facing normals on the peers' pairs.
+    /// Sign convention. Default [`NormalOrientation::UPWARD`]: FPFH's share of correct
+    /// matches on real KITTI stays 5.0–5.4 % whatever the heading, where the eigen-solver's
+    /// sign (Open3D's) gives 5.6 % on aligned scans and 2.8–3.3 % on turned ones.
     pub orientation: NormalOrientation,
 }
 
@@ -60,7 +86,7 @@ impl Default for NormalConfig {
         NormalConfig {
             radius: 0.6,
             max_nn: 30,
-            orientation: NormalOrientation::Unoriented,
+            orientation: NormalOrientation::UPWARD,
         }
     }
 }
@@ -146,16 +172,31 @@ fn normals_from_lists(
                 let v = smallest_eigenvector(&cov);
                 [v.x as f32, v.y as f32, v.z as f32]
             };
-            if let NormalOrientation::TowardsViewpoint { viewpoint } = orientation {
+            let faces = |n: &[f32; 3], viewpoint: &[f32; 3]| {
                 let p = points[i];
                 let to_vp = [
                     viewpoint[0] - p[0],
                     viewpoint[1] - p[1],
                     viewpoint[2] - p[2],
                 ];
-                if n[0] * to_vp[0] + n[1] * to_vp[1] + n[2] * to_vp[2] < 0.0 {
-                    n = [-n[0], -n[1], -n[2]];
+                n[0] * to_vp[0] + n[1] * to_vp[1] + n[2] * to_vp[2] >= 0.0
+            };
+            let flip = match orientation {
+                NormalOrientation::Unoriented => false,
+                NormalOrientation::TowardsViewpoint { viewpoint } => !faces(&n, viewpoint),
+                NormalOrientation::Upward {
+                    viewpoint,
+                    min_vertical,
+                } => {
+                    if n[2].abs() >= *min_vertical {
+                        n[2] < 0.0
+                    } else {
+                        !faces(&n, viewpoint)
+                    }
                 }
+            };
+            if flip {
+                n = [-n[0], -n[1], -n[2]];
             }
             n
         })

@@ -31,6 +31,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result, check_points, check_positive};
+use crate::ground::{GroundConfig, ground_mask};
 use crate::matching::{Correspondence, FeatureView, nearest_features_both};
 use crate::result::Registration;
 use crate::rigid::{Moments, fit_rigid_minimal};
@@ -81,6 +82,11 @@ pub struct RansacConfig {
     /// Refit the best hypothesis on its inliers (kept when it has at least as many inliers).
     /// Default false: neither Open3D version does it.
     pub refit_on_inliers: bool,
+    /// Score hypotheses by inliers with correspondences between two ground points weighed
+    /// down ([`crate::GroundConfig`], z-up sensor frames), the graph estimator's defence
+    /// against the identity trap; confidence semantics only (the exit rule still uses the
+    /// plain inlier ratio). Default `None`: Open3D's plain count.
+    pub ground: Option<GroundConfig>,
     /// Seed of the random streams.
     pub seed: u64,
 }
@@ -96,6 +102,7 @@ impl Default for RansacConfig {
             criteria: RansacCriteria::Confidence { confidence: 1.0 },
             mutual_filter: false,
             refit_on_inliers: false,
+            ground: None,
             seed: 0,
         }
     }
@@ -115,6 +122,7 @@ impl RansacConfig {
             criteria: RansacCriteria::Confidence { confidence: 0.999 },
             mutual_filter: true,
             refit_on_inliers: false,
+            ground: None,
             seed: 0,
         }
     }
@@ -155,6 +163,9 @@ impl RansacConfig {
         }
         if let Some(d) = self.distance_threshold {
             check_positive("distance_threshold", d)?;
+        }
+        if let Some(g) = &self.ground {
+            g.validate()?;
         }
         if self.max_iterations == 0 {
             return Err(Error::invalid("max_iterations", 0, "must be at least 1"));
@@ -264,18 +275,21 @@ struct Hypothesis {
     /// Position among the batch's validated hypotheses (max-validation merging).
     validation: usize,
     num_inliers: usize,
+    /// The inliers weighed (ground-to-ground ones by `GroundConfig::weight`); equal to
+    /// `num_inliers` without ground weighting.
+    support: f32,
     rmse: f64,
     pose: Pose,
 }
 
 impl Hypothesis {
-    /// Open3D's `IsBetterRANSACThan`: more inliers, or as many with a lower RMSE.
+    /// Open3D's `IsBetterRANSACThan`: more inliers, or as many with a lower RMSE (with ground
+    /// weighting: more weighed support).
     fn better_than(&self, other: Option<&Hypothesis>) -> bool {
         match other {
             None => self.num_inliers > 0,
             Some(o) => {
-                self.num_inliers > o.num_inliers
-                    || (self.num_inliers == o.num_inliers && self.rmse < o.rmse)
+                self.support > o.support || (self.support == o.support && self.rmse < o.rmse)
             }
         }
     }
@@ -296,10 +310,33 @@ struct Soa {
     tx: Vec<f32>,
     ty: Vec<f32>,
     tz: Vec<f32>,
+    /// Weight of each correspondence (all 1 without ground weighting).
+    w: Vec<f32>,
 }
 
 impl Soa {
-    fn new(source: &[[f32; 3]], target: &[[f32; 3]], corr: &[Correspondence]) -> Soa {
+    fn new(
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        corr: &[Correspondence],
+        ground: Option<&GroundConfig>,
+    ) -> Soa {
+        let w = match ground {
+            None => vec![1.0; corr.len()],
+            Some(g) => {
+                let gs = ground_mask(source, g.cell_size, g.height);
+                let gt = ground_mask(target, g.cell_size, g.height);
+                corr.iter()
+                    .map(|c| {
+                        if gs[c.source as usize] && gt[c.target as usize] {
+                            g.weight as f32
+                        } else {
+                            1.0
+                        }
+                    })
+                    .collect()
+            }
+        };
         let col = |pts: &[[f32; 3]], k: usize, src: bool| -> Vec<f32> {
             corr.iter()
                 .map(|c| pts[if src { c.source } else { c.target } as usize][k])
@@ -312,17 +349,20 @@ impl Soa {
             tx: col(target, 0, false),
             ty: col(target, 1, false),
             tz: col(target, 2, false),
+            w,
         }
     }
 }
 
 #[inline(always)]
-fn count_inliers_impl(soa: &Soa, m: &[f32; 12], thr2: f32) -> (usize, f64) {
+fn count_inliers_impl(soa: &Soa, m: &[f32; 12], thr2: f32) -> (usize, f64, f32) {
     let mut count = 0u32;
     let mut err = 0f32;
+    let mut support = 0f32;
     let n = soa.sx.len();
     let (sx, sy, sz) = (&soa.sx[..n], &soa.sy[..n], &soa.sz[..n]);
     let (tx, ty, tz) = (&soa.tx[..n], &soa.ty[..n], &soa.tz[..n]);
+    let w = &soa.w[..n];
     for k in 0..n {
         let dx = m[0] * sx[k] + m[1] * sy[k] + m[2] * sz[k] + m[3] - tx[k];
         let dy = m[4] * sx[k] + m[5] * sy[k] + m[6] * sz[k] + m[7] - ty[k];
@@ -331,17 +371,18 @@ fn count_inliers_impl(soa: &Soa, m: &[f32; 12], thr2: f32) -> (usize, f64) {
         let inl = d2 < thr2;
         count += inl as u32;
         err += if inl { d2 } else { 0.0 };
+        support += if inl { w[k] } else { 0.0 };
     }
-    (count as usize, err as f64)
+    (count as usize, err as f64, support)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn count_inliers_avx2(soa: &Soa, m: &[f32; 12], thr2: f32) -> (usize, f64) {
+fn count_inliers_avx2(soa: &Soa, m: &[f32; 12], thr2: f32) -> (usize, f64, f32) {
     count_inliers_impl(soa, m, thr2)
 }
 
-fn count_inliers(avx2: bool, soa: &Soa, m: &[f32; 12], thr2: f32) -> (usize, f64) {
+fn count_inliers(avx2: bool, soa: &Soa, m: &[f32; 12], thr2: f32) -> (usize, f64, f32) {
     #[cfg(target_arch = "x86_64")]
     if avx2 {
         // SAFETY: `avx2` is true only when the CPU reported AVX2 at run time.
@@ -379,18 +420,27 @@ struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
-    /// Scores a pose: (inliers, RMSE \[m\]) under the run's semantics.
-    fn score(&self, pose: &Pose) -> (usize, f64) {
+    /// Scores a pose: (inliers, weighed support, RMSE \[m\]) under the run's semantics.
+    fn score(&self, pose: &Pose) -> (usize, f32, f64) {
         let thr = self.cfg.max_correspondence_distance;
         match &self.target_tree {
             None => {
-                let (n, err) = count_inliers(
+                let (n, err, support) = count_inliers(
                     self.avx2,
                     &self.soa,
                     &pose_rows_f32(pose),
                     (thr * thr) as f32,
                 );
-                (n, if n > 0 { (err / n as f64).sqrt() } else { 0.0 })
+                let support = if self.cfg.ground.is_some() {
+                    support
+                } else {
+                    n as f32
+                };
+                (
+                    n,
+                    support,
+                    if n > 0 { (err / n as f64).sqrt() } else { 0.0 },
+                )
             }
             Some(tree) => {
                 // Open3D ≤ 0.11 `GetRegistrationResultAndCorrespondences`: every source point,
@@ -407,7 +457,11 @@ impl Ctx<'_> {
                         err += nn.distance_sq as f64;
                     }
                 }
-                (n, if n > 0 { (err / n as f64).sqrt() } else { 0.0 })
+                (
+                    n,
+                    n as f32,
+                    if n > 0 { (err / n as f64).sqrt() } else { 0.0 },
+                )
             }
         }
     }
@@ -457,11 +511,12 @@ impl Ctx<'_> {
             {
                 continue;
             }
-            let (num_inliers, rmse) = self.score(&pose);
+            let (num_inliers, support, rmse) = self.score(&pose);
             let h = Hypothesis {
                 iteration: itr,
                 validation: out.validated.len(),
                 num_inliers,
+                support,
                 rmse,
                 pose,
             };
@@ -554,7 +609,7 @@ pub fn ransac_from_correspondences(
         source,
         target,
         corr: correspondences,
-        soa: Soa::new(source, target, correspondences),
+        soa: Soa::new(source, target, correspondences, cfg.ground.as_ref()),
         cfg,
         target_tree,
         avx2,

@@ -53,6 +53,7 @@ fn cfg(threshold: f64, seed: u64) -> RansacConfig {
         criteria: RansacCriteria::Confidence { confidence: 0.999 },
         mutual_filter: false,
         refit_on_inliers: false,
+        ground: None,
         seed,
     }
 }

@@ -5,7 +5,10 @@
 //! and the verdict under each criterion; with `--out aligned.ply` both full clouds, the source
 //! aligned, coloured apart (source orange, target blue).
 //!
-//! The estimator is the correspondence graph by default (`--estimator ransac` runs the
+//! The scans are voxelized as `apr eval` and training do (the first point of each voxel), so
+//! FPFH here and FPFH in `apr eval` see the same voxels, descriptors and matches, and go through
+//! the same estimators (`apr_register::register_features`). The estimator is the
+//! correspondence graph by default (`--estimator ransac` runs the
 //! project's FPFH RANSAC baseline, the recipe of `../shared/peers/bench_o3d_reg.py`). The voxel
 //! follows the scans' density unless `--voxel` gives it (`apr_register::fpfh_voxel_for`), and
 //! the voxel-dependent radii scale with it: normals 2 v / 30, FPFH 5 v / 100, RANSAC and ICP
@@ -86,9 +89,10 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Print the result as one JSON object instead of text: `descriptor`, `points`, `voxels`,
-    /// `voxel_m`, `target_from_source` (4 × 4, row-major), `ransac` and `icp` (inliers,
-    /// correspondences, inlier ratio, RMSE in metres, iterations, converged), `time_ms`, and with
-    /// `--gt` the `verdicts` per stage.
+    /// `voxel_m`, `target_from_source` (4 × 4, row-major), `estimator` (`graph` or `ransac`),
+    /// the estimator's summary under that name and `icp` (inliers, correspondences, inlier
+    /// ratio, RMSE in metres, hypotheses or iterations, converged), `time_ms`, and with `--gt`
+    /// the `verdicts` per stage.
     #[arg(long)]
     pub json: bool,
     /// Worker threads (default: rayon's default, `RAYON_NUM_THREADS` or one per core).
@@ -177,8 +181,11 @@ pub fn config_for(
     ransac_iterations: usize,
     seed: u64,
 ) -> FpfhRegistrationConfig {
+    // The first point of each voxel, as `apr eval` and training voxelize: one pair of `apr
+    // register` is one pair of `apr eval` (same voxels, descriptors, matching and estimator).
     let mut cfg = FpfhRegistrationConfig {
         voxel_size: voxel,
+        downsample: apr_register::Downsample::FirstPoint,
         ..Default::default()
     };
     cfg.normals.radius = 2.0 * voxel;

@@ -725,3 +725,45 @@ fn heading_search_registers_the_candidate_that_matches() {
     let e = cfg.validate().unwrap_err().to_string();
     assert!(e.contains("heading_search.num_headings"), "{e}");
 }
+
+/// Two estimators give each method two rows, `NAME` (RANSAC) and `NAME [graph]`, from one
+/// description of each frame; both register the fixture's pairs, and an estimator listed twice
+/// or none is a config error.
+#[test]
+fn every_estimator_is_a_row_of_its_own() {
+    let (mut s, _) = fixture();
+    let mut cfg = quick_config();
+    cfg.estimators = vec![EstimatorKind::Ransac, EstimatorKind::Graph];
+    let pairs = [pair(0, 1), pair(0, 2)];
+    let mut rec = Recorder::default();
+    let r = evaluate(&[EvalMethod::fpfh()], &pairs, &mut s, &cfg, &mut rec).unwrap();
+    assert_eq!(
+        rec.started.as_ref().unwrap().1,
+        vec!["FPFH".to_string(), "FPFH [graph]".to_string()]
+    );
+    let names: Vec<&str> = r.records.iter().map(|r| r.method.as_str()).collect();
+    assert_eq!(names, ["FPFH", "FPFH [graph]", "FPFH", "FPFH [graph]"]);
+    for record in &r.records {
+        assert_eq!(record.status, PairStatus::Registered, "{record:?}");
+        assert!(record.normal, "{record:?}");
+    }
+    // The graph row's hypotheses are its seeds: at most seed_ratio of the graph.
+    let g = cfg.graph_for(&EvalMethod::fpfh());
+    let max_seeds = (g.max_correspondences as f64 * g.seed_ratio).ceil() as usize;
+    assert!(r.records[1].ransac_iterations.unwrap() <= max_seeds);
+    assert_eq!(r.methods.len(), 2);
+    // Each frame was loaded once for both rows.
+    assert!(
+        s.frame_loads.values().all(|&n| n == 1),
+        "{:?}",
+        s.frame_loads
+    );
+    for bad in [vec![], vec![EstimatorKind::Graph, EstimatorKind::Graph]] {
+        let cfg = EvalConfig {
+            estimators: bad,
+            ..quick_config()
+        };
+        let e = evaluate(&[EvalMethod::fpfh()], &pairs, &mut s, &cfg, &mut ()).unwrap_err();
+        assert!(e.to_string().contains("estimators"), "{e}");
+    }
+}
