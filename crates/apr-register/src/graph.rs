@@ -30,10 +30,13 @@
 //! `Σ max(0, 1 − rᵢ² / τ²)` (MSAC, Torr & Zisserman 2000), which prefers the pose that puts its
 //! inliers *closest*; [`GraphScoring::Count`] is the inlier count of Open3D's RANSAC.
 //!
-//! **Cost.** Steps 1–2 are `O(K²)` distance pairs (f32, vectorised, rows in parallel); step 3
-//! is `O(seeds · deg · K / 64)` bit operations on packed adjacency rows. Nothing is random:
-//! the result depends on the inputs only, never on the thread count (rows and seeds are
-//! computed in parallel and combined in index order).
+//! **Cost.** Steps 1–2 are `O(K²)` pairs of squared lengths (f32, vectorised, rows in
+//! parallel; compatibility is decided without a square root, `|√a − √b| < τ_c` ⟺
+//! `c < 0 ∨ c² < 4ab` with `c = a + b − τ_c²`); step 3 is `O(seeds · deg · K / 64)` bit
+//! operations on packed adjacency rows (AVX2 + POPCNT where the CPU has them, with results
+//! identical to the portable code: no fused operations). Nothing is random: the result depends
+//! on the inputs only, never on the thread count (rows and seeds are computed in parallel and
+//! combined in index order).
 
 use nalgebra::Vector3;
 use rayon::prelude::*;
@@ -199,41 +202,19 @@ impl Graph {
         let tau = cfg.compatibility_threshold as f32;
         let tau2 = tau * tau;
         let nms2 = (cfg.nms_radius * cfg.nms_radius) as f32;
+        let avx2 = avx2_available();
         let rows: Vec<GraphRow> = (0..k)
             .into_par_iter()
             .map_init(
                 || (vec![0f32; k], vec![0f32; k]),
                 |(diff, ds2), i| {
-                    row_differences(&s, &t, i, diff, ds2);
-                    // Pack `diff < τ_c` 64 at a time (branch-free), then visit the set bits.
-                    let mut bits = vec![0u64; words];
-                    for (w, word) in bits.iter_mut().enumerate() {
-                        let lo = w * 64;
-                        let chunk = &diff[lo..(lo + 64).min(k)];
-                        let mut b = 0u64;
-                        for (bit, &d) in chunk.iter().enumerate() {
-                            b |= ((d < tau) as u64) << bit;
-                        }
-                        *word = b;
+                    let p = RowParams { words, tau2, nms2 };
+                    #[cfg(target_arch = "x86_64")]
+                    if avx2 {
+                        // SAFETY: `avx2` is true only when the CPU reported AVX2 and POPCNT.
+                        return unsafe { build_row_avx2(&s, &t, i, diff, ds2, &p) };
                     }
-                    bits[i / 64] &= !(1u64 << (i % 64));
-                    let mut soft = Vec::new();
-                    let mut near = Vec::new();
-                    for (w, &word) in bits.iter().enumerate() {
-                        let mut b = word;
-                        while b != 0 {
-                            let j = w * 64 + b.trailing_zeros() as usize;
-                            b &= b - 1;
-                            let d = diff[j];
-                            soft.push((j as u32, 1.0 - d * d / tau2));
-                        }
-                    }
-                    for (j, &d2) in ds2.iter().enumerate() {
-                        if d2 < nms2 && j != i {
-                            near.push(j as u32);
-                        }
-                    }
-                    (bits, soft, near)
+                    build_row(&s, &t, i, diff, ds2, &p)
                 },
             )
             .collect();
@@ -272,29 +253,111 @@ impl Graph {
     }
 }
 
-/// Row `i` of the length differences `|‖sᵢ − sⱼ‖ − ‖tᵢ − tⱼ‖|` into `diff`, and the squared
-/// source distances into `ds2` (one vectorisable pass).
-fn row_differences(
+/// Constants of one adjacency row.
+struct RowParams {
+    words: usize,
+    tau2: f32,
+    nms2: f32,
+}
+
+/// Row `i` of the graph: the compatibility bits, the soft edges and the NMS neighbours.
+#[inline(always)]
+fn build_row(
     s: &[Vec<f32>; 3],
     t: &[Vec<f32>; 3],
     i: usize,
     diff: &mut [f32],
     ds2: &mut [f32],
-) {
+    p: &RowParams,
+) -> GraphRow {
+    let (words, tau2, nms2) = (p.words, p.tau2, p.nms2);
+    let k = s[0].len();
+    let dt2 = diff;
+    row_lengths(s, t, i, ds2, dt2);
+    // `|‖sᵢ − sⱼ‖ − ‖tᵢ − tⱼ‖| < τ_c` as one byte per pair (a vectorisable pass), then packed
+    // 64 to a word, then the set bits visited.
+    let mut mask = vec![0u8; words * 64];
+    for ((m, &a), &b) in mask[..k].iter_mut().zip(&ds2[..k]).zip(&dt2[..k]) {
+        *m = compatible_lengths(a, b, tau2) as u8;
+    }
+    let mut bits = vec![0u64; words];
+    for (word, chunk) in bits.iter_mut().zip(mask.chunks_exact(64)) {
+        let mut packed = 0u64;
+        for (bit, &m) in chunk.iter().enumerate() {
+            packed |= (m as u64) << bit;
+        }
+        *word = packed;
+    }
+    bits[i / 64] &= !(1u64 << (i % 64));
+    let mut soft = Vec::new();
+    let mut near = Vec::new();
+    for (w, &word) in bits.iter().enumerate() {
+        let mut b = word;
+        while b != 0 {
+            let j = w * 64 + b.trailing_zeros() as usize;
+            b &= b - 1;
+            let d = ds2[j].sqrt() - dt2[j].sqrt();
+            soft.push((j as u32, (1.0 - d * d / tau2).max(0.0)));
+        }
+    }
+    for (j, &d2) in ds2.iter().enumerate() {
+        if d2 < nms2 && j != i {
+            near.push(j as u32);
+        }
+    }
+    (bits, soft, near)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,popcnt")]
+fn build_row_avx2(
+    s: &[Vec<f32>; 3],
+    t: &[Vec<f32>; 3],
+    i: usize,
+    diff: &mut [f32],
+    ds2: &mut [f32],
+    p: &RowParams,
+) -> GraphRow {
+    build_row(s, t, i, diff, ds2, p)
+}
+
+/// Row `i` of the squared lengths `‖sᵢ − sⱼ‖²` into `ds2` and `‖tᵢ − tⱼ‖²` into `dt2` (one
+/// vectorisable pass).
+#[inline(always)]
+fn row_lengths(s: &[Vec<f32>; 3], t: &[Vec<f32>; 3], i: usize, ds2: &mut [f32], dt2: &mut [f32]) {
     let k = s[0].len();
     let (sx, sy, sz) = (s[0][i], s[1][i], s[2][i]);
     let (tx, ty, tz) = (t[0][i], t[1][i], t[2][i]);
     let (ax, ay, az) = (&s[0][..k], &s[1][..k], &s[2][..k]);
     let (bx, by, bz) = (&t[0][..k], &t[1][..k], &t[2][..k]);
-    let diff = &mut diff[..k];
     let ds2 = &mut ds2[..k];
+    let dt2 = &mut dt2[..k];
     for j in 0..k {
         let (dx, dy, dz) = (ax[j] - sx, ay[j] - sy, az[j] - sz);
         let (ex, ey, ez) = (bx[j] - tx, by[j] - ty, bz[j] - tz);
-        let a = dx * dx + dy * dy + dz * dz;
-        let b = ex * ex + ey * ey + ez * ez;
-        ds2[j] = a;
-        diff[j] = (a.sqrt() - b.sqrt()).abs();
+        ds2[j] = dx * dx + dy * dy + dz * dz;
+        dt2[j] = ex * ex + ey * ey + ez * ez;
+    }
+}
+
+/// `|√a − √b| < τ` without a square root: with `c = a + b − τ²`, it holds when `c < 0` or
+/// `c² < 4ab` (`(c² − 4ab) = (d² − τ²)((√a + √b)² − τ²)` for `d = √a − √b`).
+#[inline(always)]
+fn compatible_lengths(a: f32, b: f32, tau2: f32) -> bool {
+    let c = a + b - tau2;
+    c < 0.0 || c * c < 4.0 * a * b
+}
+
+/// Whether the AVX2 + POPCNT kernels may run (the same results as the portable ones: no
+/// fused operations, exact square roots).
+fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -307,7 +370,12 @@ fn leading_eigenvector(
 ) -> Vec<f64> {
     let mut v = vec![1.0 / (n as f64).sqrt(); n];
     for _ in 0..iterations {
-        let w: Vec<f64> = (0..n).into_par_iter().map(|i| mul(&v, i)).collect();
+        // Small matrices (the seeds' consensus sets) stay on the calling thread.
+        let w: Vec<f64> = if n >= 1024 {
+            (0..n).into_par_iter().map(|i| mul(&v, i)).collect()
+        } else {
+            (0..n).map(|i| mul(&v, i)).collect()
+        };
         let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt();
         if norm <= 0.0 || !norm.is_finite() {
             break;
@@ -319,7 +387,7 @@ fn leading_eigenvector(
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
         v = next;
-        if change < 1e-9 {
+        if change < 1e-7 {
             break;
         }
     }
@@ -492,7 +560,24 @@ enum SeedOutcome {
 }
 
 /// One seed's hypothesis (module docs, step 3–4): the consensus set and its weighted fit.
-fn seed_hypothesis(g: &Graph, seed: usize, cfg: &GraphConfig) -> SeedOutcome {
+fn seed_hypothesis(g: &Graph, seed: usize, cfg: &GraphConfig, avx2: bool) -> SeedOutcome {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is true only when the CPU reported AVX2 and POPCNT.
+        return unsafe { seed_hypothesis_avx2(g, seed, cfg) };
+    }
+    let _ = avx2;
+    seed_hypothesis_impl(g, seed, cfg)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,popcnt")]
+fn seed_hypothesis_avx2(g: &Graph, seed: usize, cfg: &GraphConfig) -> SeedOutcome {
+    seed_hypothesis_impl(g, seed, cfg)
+}
+
+#[inline(always)]
+fn seed_hypothesis_impl(g: &Graph, seed: usize, cfg: &GraphConfig) -> SeedOutcome {
     let row = g.row(seed);
     // SC²(seed, j) over the seed's neighbours; the seed itself leads (it shares every one).
     let mut cands: Vec<(usize, f64)> = vec![(seed, f64::INFINITY)];
@@ -639,12 +724,21 @@ pub fn graph_from_correspondences(
     let w_graph: Vec<f64> = chosen.iter().map(|&i| weights[i] as f64).collect();
 
     // Seeds: spectral scores, non-maximum suppression in the source cloud.
-    let score = leading_eigenvector(k, cfg.power_iterations, |v, i| {
-        w_graph[i]
-            * g.soft[i]
+    // The soft matrix with the ground weights folded in: wᵢ · Mᵢⱼ · wⱼ.
+    let weighted: Vec<Vec<(u32, f32)>> = (0..k)
+        .into_par_iter()
+        .map(|i| {
+            g.soft[i]
                 .iter()
-                .map(|&(j, w)| w as f64 * w_graph[j as usize] * v[j as usize])
-                .sum::<f64>()
+                .map(|&(j, w)| (j, w * (w_graph[i] * w_graph[j as usize]) as f32))
+                .collect()
+        })
+        .collect();
+    let score = leading_eigenvector(k, cfg.power_iterations, |v, i| {
+        weighted[i]
+            .iter()
+            .map(|&(j, w)| w as f64 * v[j as usize])
+            .sum::<f64>()
     });
     let local_max: Vec<(usize, f64)> = (0..k)
         .filter(|&i| g.near[i].iter().all(|&j| score[i] >= score[j as usize]))
@@ -653,9 +747,10 @@ pub fn graph_from_correspondences(
     let num_seeds = ((k as f64 * cfg.seed_ratio).ceil() as usize).max(1);
     let seeds = top_k(local_max, num_seeds);
 
+    let avx2 = avx2_available();
     let outcomes: Vec<SeedOutcome> = seeds
         .par_iter()
-        .map(|&s| seed_hypothesis(&g, s, cfg))
+        .map(|&s| seed_hypothesis(&g, s, cfg, avx2))
         .collect();
     let hypotheses: Vec<Option<Pose>> = outcomes
         .iter()
