@@ -82,7 +82,7 @@ pub struct GraphConfig {
     pub k1: usize,
     /// Second-stage consensus set per seed \[count\], at most `k1`. Default 20.
     pub k2: usize,
-    /// Power iterations for the leading eigenvectors \[count\]. Default 20.
+    /// Power iterations for the leading eigenvectors \[count\] (SC²-PCR runs 10). Default 10.
     pub power_iterations: usize,
     /// Refits of the winner on its inliers \[count\]; 0 skips refinement. Default 20.
     pub refine_iterations: usize,
@@ -107,7 +107,7 @@ impl Default for GraphConfig {
             nms_radius: 0.6,
             k1: 30,
             k2: 20,
-            power_iterations: 20,
+            power_iterations: 10,
             refine_iterations: 20,
             scoring: GraphScoring::Truncated,
             mutual_filter: false,
@@ -276,18 +276,27 @@ fn build_row(
     row_lengths(s, t, i, ds2, dt2);
     // `|‖sᵢ − sⱼ‖ − ‖tᵢ − tⱼ‖| < τ_c` as one byte per pair (a vectorisable pass), then packed
     // 64 to a word, then the set bits visited.
+    // Bit 0 of each byte: compatible; bit 1: within the NMS radius in the source.
     let mut mask = vec![0u8; words * 64];
     for ((m, &a), &b) in mask[..k].iter_mut().zip(&ds2[..k]).zip(&dt2[..k]) {
-        *m = compatible_lengths(a, b, tau2) as u8;
+        *m = compatible_lengths(a, b, tau2) as u8 | (((a < nms2) as u8) << 1);
     }
     let mut bits = vec![0u64; words];
-    for (word, chunk) in bits.iter_mut().zip(mask.chunks_exact(64)) {
-        let mut packed = 0u64;
+    let mut near_bits = vec![0u64; words];
+    for ((word, near_word), chunk) in bits
+        .iter_mut()
+        .zip(near_bits.iter_mut())
+        .zip(mask.chunks_exact(64))
+    {
+        let (mut packed, mut packed_near) = (0u64, 0u64);
         for (bit, &m) in chunk.iter().enumerate() {
-            packed |= (m as u64) << bit;
+            packed |= ((m & 1) as u64) << bit;
+            packed_near |= ((m >> 1) as u64) << bit;
         }
         *word = packed;
+        *near_word = packed_near;
     }
+    near_bits[i / 64] &= !(1u64 << (i % 64));
     bits[i / 64] &= !(1u64 << (i % 64));
     let mut soft = Vec::new();
     let mut near = Vec::new();
@@ -300,9 +309,11 @@ fn build_row(
             soft.push((j as u32, (1.0 - d * d / tau2).max(0.0)));
         }
     }
-    for (j, &d2) in ds2.iter().enumerate() {
-        if d2 < nms2 && j != i {
-            near.push(j as u32);
+    for (w, &word) in near_bits.iter().enumerate() {
+        let mut b = word;
+        while b != 0 {
+            near.push((w * 64 + b.trailing_zeros() as usize) as u32);
+            b &= b - 1;
         }
     }
     (bits, soft, near)
