@@ -28,7 +28,11 @@
 //!
 //! **Scoring.** [`GraphScoring::Truncated`] (default) scores a pose by the truncated quadratic
 //! `Σ max(0, 1 − rᵢ² / τ²)` (MSAC, Torr & Zisserman 2000), which prefers the pose that puts its
-//! inliers *closest*; [`GraphScoring::Count`] is the inlier count of Open3D's RANSAC.
+//! inliers *closest*; [`GraphScoring::Count`] is the inlier count of Open3D's RANSAC. With
+//! [`GraphConfig::ground`] (the default), a correspondence between two ground points weighs 0.2
+//! in the seed scores (the spectral matrix becomes `wᵢ Mᵢⱼ wⱼ`), the hypothesis scores and the
+//! refinement: the road around both sensors matches itself at equal positions and would
+//! otherwise make the identity win ([`crate::ground_mask`], measured in docs/RESULTS.md).
 //!
 //! **Cost.** Steps 1–2 are `O(K²)` pairs of squared lengths (f32, vectorised, rows in
 //! parallel; compatibility is decided without a square root, `|√a − √b| < τ_c` ⟺

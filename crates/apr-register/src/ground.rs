@@ -4,10 +4,10 @@
 //! the rings that the beams draw on it sit at the same ranges, and the road between the same
 //! curbs looks the same wherever the car is. Their descriptors match at *equal positions in
 //! the two sensor frames*, and those matches all agree with the identity. Measured on the
-//! failing synthetic pairs (docs/RESULTS.md, "What supports the identity"), 70–100 % of the
-//! identity's support is ground against 20–50 % of the truth's; a correspondence between two
-//! ground points constrains only height, roll and pitch, never the along-street offset that
-//! tells the truth from the identity. [`crate::GraphConfig::ground`] therefore weighs them
+//! held-out synthetic pairs at [5, 30] m (docs/RESULTS.md, "What fails, and what supports the
+//! identity"), 84 % of the identity's support is ground against 33 % of the truth's; a
+//! correspondence between two ground points constrains only height, roll and pitch, never the
+//! along-street offset that tells the truth from the identity. [`crate::GraphConfig::ground`] therefore weighs them
 //! down in the scores.
 //!
 //! The classification is a height test over a horizontal grid: a point is ground when it lies
