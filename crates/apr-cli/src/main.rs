@@ -53,9 +53,11 @@ enum Command {
     #[command(after_help = "Examples:\n  apr info scan.bin other.pcd
   apr info --json sequences/00/velodyne/000000.bin")]
     Info(cmd::info::Args),
-    /// Register two scans (FPFH or learned descriptors + RANSAC, optional ICP); --gt: verdicts.
+    /// Register two scans (FPFH or learned descriptors + the correspondence graph or RANSAC,
+    /// optional ICP); --gt: verdicts.
     #[command(
-        after_help = "Examples:\n  apr register a.bin b.bin                            # FPFH + RANSAC
+        after_help = "Examples:\n  apr register a.bin b.bin                            # FPFH + the graph estimator
+  apr register a.bin b.bin --estimator ransac --voxel 0.3  # the Open3D-style baseline
   apr register a.bin b.bin --icp --gt gt.txt --out aligned.ply
   apr register a.bin b.bin --weights models/fcgf-synth.safetensors --json"
     )]
