@@ -212,7 +212,7 @@ fn every_command_has_examples_and_threads_where_it_works_in_parallel() {
 }
 
 /// Two 3-point clouds are no registration problem: `apr register` says so (exit 1) instead of
-/// printing a confident transform.
+/// printing a confident transform, with either estimator.
 #[test]
 fn register_refuses_to_invent_a_pose() {
     let dir = tempfile::tempdir().unwrap();
@@ -221,12 +221,22 @@ fn register_refuses_to_invent_a_pose() {
     let tri = |dx: f32| PointCloud::new(vec![[dx, 0.0, 0.0], [dx + 1.0, 0.0, 0.0], [dx, 1.0, 0.0]]);
     io::write(&a, &tri(0.0)).unwrap();
     io::write(&b, &tri(5.0)).unwrap();
-    let out = apr(&[Path::new("register"), &a, &b]);
-    let err = text(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{}{err}", text(&out.stdout));
-    assert!(
-        err.contains("support no pose") || err.contains("no hypothesis"),
-        "{err}"
-    );
-    assert!(!text(&out.stdout).contains("target_from_source"));
+    for estimator in ["graph", "ransac"] {
+        let out = apr(&[
+            Path::new("register"),
+            &a,
+            &b,
+            Path::new("--estimator"),
+            Path::new(estimator),
+        ]);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{}{err}", text(&out.stdout));
+        assert!(
+            err.contains("support no pose")
+                || err.contains("no hypothesis")
+                || err.contains("degenerate rigid fit"),
+            "{estimator}: {err}"
+        );
+        assert!(!text(&out.stdout).contains("target_from_source"));
+    }
 }
