@@ -47,7 +47,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result, check_points, check_positive};
-use crate::ground::{GroundConfig, ground_mask};
+use crate::ground::{GroundConfig, correspondence_weights};
 use crate::matching::Correspondence;
 use crate::result::Registration;
 use crate::rigid::Moments;
@@ -718,23 +718,7 @@ pub fn graph_from_correspondences(
         .map(|&i| target[correspondences[i].target as usize])
         .collect();
     // Ground-to-ground correspondences weigh less (crate::ground's module docs).
-    let weights: Vec<f32> = match &cfg.ground {
-        None => vec![1.0; n],
-        Some(gc) => {
-            let gs = ground_mask(source, gc.cell_size, gc.height);
-            let gt = ground_mask(target, gc.cell_size, gc.height);
-            correspondences
-                .iter()
-                .map(|c| {
-                    if gs[c.source as usize] && gt[c.target as usize] {
-                        gc.weight as f32
-                    } else {
-                        1.0
-                    }
-                })
-                .collect()
-        }
-    };
+    let weights = correspondence_weights(source, target, correspondences, cfg.ground.as_ref());
     let g = Graph::build(&sp, &tp, cfg);
     let w_graph: Vec<f64> = chosen.iter().map(|&i| weights[i] as f64).collect();
 

@@ -81,6 +81,31 @@ pub fn ground_mask(points: &[[f32; 3]], cell_size: f64, height: f64) -> Vec<bool
         .collect()
 }
 
+/// The weight of each correspondence under `cfg`: `cfg.weight` when both its points are ground
+/// ([`ground_mask`]), 1 otherwise; all 1 without a config. Indices must be in range.
+pub(crate) fn correspondence_weights(
+    source: &[[f32; 3]],
+    target: &[[f32; 3]],
+    correspondences: &[crate::Correspondence],
+    cfg: Option<&GroundConfig>,
+) -> Vec<f32> {
+    let Some(g) = cfg else {
+        return vec![1.0; correspondences.len()];
+    };
+    let gs = ground_mask(source, g.cell_size, g.height);
+    let gt = ground_mask(target, g.cell_size, g.height);
+    correspondences
+        .iter()
+        .map(|c| {
+            if gs[c.source as usize] && gt[c.target as usize] {
+                g.weight as f32
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -31,8 +31,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result, check_points, check_positive};
-use crate::ground::{GroundConfig, ground_mask};
-use crate::matching::{Correspondence, FeatureView, nearest_features_both};
+use crate::ground::{GroundConfig, correspondence_weights};
+use crate::matching::{Correspondence, FeatureView};
 use crate::result::Registration;
 use crate::rigid::{Moments, fit_rigid_minimal};
 use apr_cloud::{KdTree, Pose};
@@ -201,66 +201,32 @@ pub fn ransac_from_features(
     target_features: FeatureView<'_>,
     cfg: &RansacConfig,
 ) -> Result<Registration> {
-    cfg.validate()?;
-    crate::error::check_same_len(
-        "source",
-        source.len(),
-        "source_features",
-        source_features.len(),
-    )?;
-    crate::error::check_same_len(
-        "target",
-        target.len(),
-        "target_features",
-        target_features.len(),
-    )?;
-    let correspondences = feature_correspondences(source_features, target_features, cfg)?;
-    ransac_from_correspondences(source, target, &correspondences, cfg)
+    let estimator = crate::estimator::Estimator::Ransac(*cfg);
+    crate::estimator::register_features(
+        source,
+        target,
+        source_features,
+        target_features,
+        &estimator,
+    )
+    .map(|r| r.registration)
 }
 
 /// The correspondences [`ransac_from_features`] runs on: all source → target feature
 /// neighbours, or the mutual ones (with Open3D's fallback to all when fewer than
-/// `3 · ransac_n` are mutual).
+/// `3 · ransac_n` are mutual); [`crate::match_with_distances`] without the distances.
 pub fn feature_correspondences(
     source_features: FeatureView<'_>,
     target_features: FeatureView<'_>,
     cfg: &RansacConfig,
 ) -> Result<Vec<Correspondence>> {
-    let (fwd, back) = nearest_features_both(source_features, target_features)?;
-    let all = || -> Vec<Correspondence> {
-        fwd.iter()
-            .enumerate()
-            .map(|(i, n)| Correspondence {
-                source: i as u32,
-                target: n.index,
-            })
-            .collect()
-    };
-    if !cfg.mutual_filter {
-        return Ok(all());
-    }
-    let mutual: Vec<Correspondence> = fwd
-        .iter()
-        .enumerate()
-        .filter(|(i, n)| back[n.index as usize].index as usize == *i)
-        .map(|(i, n)| Correspondence {
-            source: i as u32,
-            target: n.index,
-        })
-        .collect();
-    if mutual.len() >= 3 * cfg.ransac_n {
-        tracing::debug!(
-            num_mutual = mutual.len(),
-            "correspondences after mutual filter"
-        );
-        Ok(mutual)
-    } else {
-        tracing::debug!(
-            num_mutual = mutual.len(),
-            "too few mutual correspondences, falling back to all"
-        );
-        Ok(all())
-    }
+    crate::estimator::match_with_distances(
+        source_features,
+        target_features,
+        cfg.mutual_filter,
+        3 * cfg.ransac_n,
+    )
+    .map(|m| m.correspondences)
 }
 
 /// Iterations per batch (one random stream each).
@@ -321,22 +287,7 @@ impl Soa {
         corr: &[Correspondence],
         ground: Option<&GroundConfig>,
     ) -> Soa {
-        let w = match ground {
-            None => vec![1.0; corr.len()],
-            Some(g) => {
-                let gs = ground_mask(source, g.cell_size, g.height);
-                let gt = ground_mask(target, g.cell_size, g.height);
-                corr.iter()
-                    .map(|c| {
-                        if gs[c.source as usize] && gt[c.target as usize] {
-                            g.weight as f32
-                        } else {
-                            1.0
-                        }
-                    })
-                    .collect()
-            }
-        };
+        let w = correspondence_weights(source, target, corr, ground);
         let col = |pts: &[[f32; 3]], k: usize, src: bool| -> Vec<f32> {
             corr.iter()
                 .map(|c| pts[if src { c.source } else { c.target } as usize][k])

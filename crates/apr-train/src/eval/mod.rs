@@ -828,7 +828,7 @@ pub fn register_searched(
         ),
         ..cfg.clone()
     };
-    let (mut matching, mut ransac_s) = (0.0, 0.0);
+    let (mut matching, mut estimation_s) = (0.0, 0.0);
     // (probe score, candidate), best first; failed probes rank last.
     let mut ranked: Vec<(usize, usize)> = match search.probe {
         HeadingProbe::Ransac => sources
@@ -838,7 +838,7 @@ pub fn register_searched(
                 |(k, s)| match register_described(s, target, pair, &probe, &probe_cfg, None) {
                     Ok(r) => {
                         matching += r.matching_seconds;
-                        ransac_s += r.estimation_seconds;
+                        estimation_s += r.estimation_seconds;
                         (r.global.num_inliers, k)
                     }
                     Err(_) => (0, k),
@@ -863,7 +863,7 @@ pub fn register_searched(
         match register_described(&sources[k], target, pair, estimator, cfg, truth) {
             Ok(r) => {
                 matching += r.matching_seconds;
-                ransac_s += r.estimation_seconds;
+                estimation_s += r.estimation_seconds;
                 if best
                     .as_ref()
                     .is_none_or(|b| r.global.num_inliers > b.global.num_inliers)
@@ -881,7 +881,7 @@ pub fn register_searched(
         Some(mut r) => {
             r.seconds = seconds;
             r.matching_seconds = matching;
-            r.estimation_seconds = ransac_s;
+            r.estimation_seconds = estimation_s;
             Ok(r)
         }
         None => {
