@@ -5,6 +5,7 @@
 
 mod distill_lokitti;
 mod fuzz_readers;
+mod sweep;
 mod tidy;
 
 use clap::{Parser, Subcommand};
@@ -27,6 +28,9 @@ enum Task {
     FuzzReaders(fuzz_readers::Args),
     /// Distil LoKITTI-style low-overlap pairs (overlap <= 30 %) from KITTI sequences.
     DistillLokitti(distill_lokitti::Args),
+    /// Run a parameter study (`configs/sweeps/*.toml`) with a release build of `apr`:
+    /// `apr sweep SPEC [--dry-run] [--only KEY=VALUE]`.
+    Sweep(sweep::Args),
 }
 
 fn main() {
@@ -35,6 +39,7 @@ fn main() {
         Task::Tidy => tidy::run(&project_root()),
         Task::FuzzReaders(args) => fuzz_readers::run(&args, &project_root()),
         Task::DistillLokitti(args) => distill_lokitti::run(&args),
+        Task::Sweep(args) => sweep::run(&args, &project_root()),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -120,6 +120,14 @@ enum Command {
   apr demo --quick      # one pair per distance bin"
     )]
     Demo(cmd::demo::Args),
+    /// Run a parameter study (`configs/sweeps/*.toml`): train and evaluate every point, resumably,
+    /// and tabulate and plot the results (`cargo xtask sweep` runs this).
+    #[command(
+        after_help = "Examples:\n  apr sweep configs/sweeps/table2-synth.toml --dry-run   # points, state, ETA
+  apr sweep configs/sweeps/table2-synth.toml             # train, evaluate, report
+  apr sweep configs/sweeps/table2-synth.toml --only phi=2"
+    )]
+    Sweep(cmd::sweep::Args),
     /// Print a shell completion script: `apr completions bash > ~/.local/share/bash-completion/completions/apr`.
     Completions {
         /// The shell.
@@ -170,6 +178,7 @@ fn main() {
         Command::View(a) => cmd::view::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Demo(a) => cmd::demo::run(a),
+        Command::Sweep(a) => cmd::sweep::run(a),
         Command::Completions { shell } => {
             use clap::CommandFactory;
             clap_complete::generate(shell, &mut Cli::command(), "apr", &mut std::io::stdout());

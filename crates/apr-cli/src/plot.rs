@@ -221,6 +221,9 @@ pub struct Series {
     pub color: Rgb,
     /// The points.
     pub points: Vec<(f64, Option<f64>)>,
+    /// A vertical interval `(low, high)` per point, drawn as a whisker with caps (e.g. a 95 %
+    /// Wilson interval); empty, or `None` entries, for none.
+    pub intervals: Vec<Option<(f64, f64)>>,
 }
 
 /// A line chart.
@@ -240,6 +243,8 @@ pub struct LineChart {
     pub x_ticks: Vec<(f64, String)>,
     /// Labelled y ticks.
     pub y_ticks: Vec<f64>,
+    /// Decimals of the y tick labels.
+    pub y_decimals: usize,
     /// The lines.
     pub series: Vec<Series>,
 }
@@ -261,7 +266,16 @@ impl LineChart {
             .max()
             .unwrap_or(1);
         let (left, right, top, bottom) = (
-            16 + th + 16 + Canvas::text_width("100", s) + 10,
+            16 + th
+                + 16
+                + self
+                    .y_ticks
+                    .iter()
+                    .map(|v| Canvas::text_width(&format!("{v:.*}", self.y_decimals), s))
+                    .max()
+                    .unwrap_or(0)
+                    .max(Canvas::text_width("100", s))
+                + 10,
             24,
             20 + th + 16,
             16 + th + 12 + tick_lines * (th + 6) - 6 + 14,
@@ -281,7 +295,7 @@ impl LineChart {
         for &v in &self.y_ticks {
             let y = py(v).round() as i64;
             cv.line((x0, y), (x1, y), 1, GRID);
-            let t = format!("{v:.0}");
+            let t = format!("{v:.*}", self.y_decimals);
             cv.text(x0 - 8 - Canvas::text_width(&t, s), y - th / 2, &t, s, INK);
         }
         for (x, t) in &self.x_ticks {
@@ -325,7 +339,14 @@ impl LineChart {
                     None => prev = None,
                 }
             }
-            for (x, y) in &series.points {
+            for (k, (x, y)) in series.points.iter().enumerate() {
+                if let Some(Some((lo, hi))) = series.intervals.get(k) {
+                    let cx = px(*x).round() as i64 + dx;
+                    let (ylo, yhi) = (py(*lo).round() as i64, py(*hi).round() as i64);
+                    cv.line((cx, ylo), (cx, yhi), 1, series.color);
+                    cv.line((cx - 4, ylo), (cx + 4, ylo), 1, series.color);
+                    cv.line((cx - 4, yhi), (cx + 4, yhi), 1, series.color);
+                }
                 if let Some(y) = y {
                     let (cx, cy) = (px(*x).round() as i64 + dx, py(*y).round() as i64);
                     cv.fill_rect(cx - 4, cy - 4, cx + 4, cy + 4, series.color);
@@ -416,16 +437,19 @@ mod tests {
             y_range: (-4.0, 104.0),
             x_ticks: vec![(7.5, "[5, 10]".into()), (45.0, "[40, 50]".into())],
             y_ticks: vec![0.0, 50.0, 100.0],
+            y_decimals: 0,
             series: vec![
                 Series {
                     name: "A".into(),
                     color: [200, 0, 0],
                     points: vec![(7.5, Some(100.0)), (45.0, Some(0.0))],
+                    intervals: Vec::new(),
                 },
                 Series {
                     name: "B".into(),
                     color: [0, 0, 200],
                     points: vec![(7.5, Some(50.0)), (25.0, None), (45.0, Some(50.0))],
+                    intervals: Vec::new(),
                 },
             ],
         };
@@ -438,5 +462,31 @@ mod tests {
         let b = count([0, 0, 200]);
         let swatch = 3 * 25 + 81 - 27;
         assert!((2 * 81 + swatch..2 * 81 + swatch + 10).contains(&b), "{b}");
+    }
+
+    #[test]
+    fn intervals_draw_whiskers_with_caps() {
+        let series = |intervals| Series {
+            name: "A".into(),
+            color: [0, 150, 0],
+            points: vec![(1.0, Some(50.0))],
+            intervals,
+        };
+        let chart = |intervals| LineChart {
+            title: "t".into(),
+            x_label: "x".into(),
+            y_label: "y".into(),
+            x_range: (0.0, 2.0),
+            y_range: (0.0, 100.0),
+            x_ticks: vec![(1.0, "1".into())],
+            y_ticks: vec![0.0, 0.5, 1.0],
+            y_decimals: 1,
+            series: vec![series(intervals)],
+        };
+        let green = |c: &Canvas| c.rgb.chunks(3).filter(|p| *p == [0, 150, 0]).count();
+        let plain = green(&chart(Vec::new()).render(400, 300));
+        let whisker = green(&chart(vec![Some((20.0, 80.0))]).render(400, 300));
+        // A 60 % tall whisker (minus the 9 px marker over it) and two 9 px caps.
+        assert!(whisker > plain + 60, "{plain} -> {whisker}");
     }
 }

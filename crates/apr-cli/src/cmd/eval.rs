@@ -153,6 +153,11 @@ pub struct Args {
     /// that meet at any heading.
     #[arg(long, value_name = "SEED")]
     pub turn_seed: Option<u64>,
+    /// The density study (the paper's Table 5): keep this fraction of every source scan's raw
+    /// points, drawn at random (seeded by `--seed` and the frame) before voxelization, so one
+    /// cloud of each pair is sparser than the other; the target stays whole. In (0, 1].
+    #[arg(long, value_name = "RATIO", value_parser = parse_fraction)]
+    pub downsample_source: Option<f64>,
     /// Test-time heading search for the learned encoders: describe each source scan under N
     /// headings (360°/N apart; 12 keeps every heading within 15° of one tried, 24 within
     /// 7.5°), score each (`--heading-probe`), fully register the best `--heading-finalists` and
@@ -204,6 +209,14 @@ pub(crate) fn parse_voxel(s: &str) -> Result<VoxelArg, String> {
         _ => Err(format!(
             "`{s}`: expected `auto` or a positive voxel edge in metres"
         )),
+    }
+}
+
+/// A fraction in (0, 1].
+pub(crate) fn parse_fraction(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 1.0 => Ok(v),
+        _ => Err(format!("`{s}`: expected a fraction in (0, 1], e.g. 0.2")),
     }
 }
 
@@ -470,6 +483,7 @@ pub fn rr_chart(report: &EvalReport) -> LineChart {
             })
             .collect(),
         y_ticks: vec![0.0, 20.0, 40.0, 60.0, 80.0, 100.0],
+        y_decimals: 0,
         series: report
             .methods
             .iter()
@@ -481,6 +495,19 @@ pub fn rr_chart(report: &EvalReport) -> LineChart {
                     .bins
                     .iter()
                     .map(|b| (0.5 * (b.min_m + b.max_m), b.recall.map(|r| 100.0 * r)))
+                    .collect(),
+                // 95 % Wilson intervals: what a bin of a few pairs can and cannot tell.
+                intervals: m
+                    .bins
+                    .iter()
+                    .map(|b| {
+                        apr_train::eval::stats::wilson_interval(
+                            b.num_successful,
+                            b.num_pairs,
+                            apr_train::eval::stats::Z95,
+                        )
+                        .map(|[lo, hi]| (100.0 * lo, 100.0 * hi))
+                    })
                     .collect(),
             })
             .collect(),
@@ -841,6 +868,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "methods": methods.iter().map(|m| m.name.clone()).collect::<Vec<_>>(),
         "weights": learned.iter().map(|(n, p)| format!("{n}={}", p.display())).collect::<Vec<_>>(),
         "turn_seed": args.turn_seed,
+        "downsample_source": args.downsample_source,
         "icp": args.icp,
         "seed": args.seed,
         "sample_points": args.sample_points,
@@ -873,6 +901,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.sample_seed = args.seed;
     cfg.sample_points = args.sample_points;
     cfg.estimators = args.estimator.clone();
+    cfg.source_keep_fraction = args.downsample_source;
     if (fpfh_voxel - 0.3).abs() > 1e-6 {
         cfg.scale_fpfh_estimators(fpfh_voxel);
     }
@@ -942,6 +971,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .map_or(String::new(), |p| format!(" from {}", p.display())),
             args.turn_seed.map_or(String::new(), |s| format!(
                 "; every scan turned by a random heading about its sensor, seed {s}"
+            )) + &args.downsample_source.map_or(String::new(), |f| format!(
+                "; every source scan thinned to {f} of its points"
             ))
         ),
         format!(

@@ -10,6 +10,7 @@ pub mod eval;
 pub mod features;
 pub mod info;
 pub mod register;
+pub mod sweep;
 pub mod synth;
 pub mod train;
 pub mod view;

@@ -20,6 +20,10 @@
 //!    the FPFH normal settings when the method has none);
 //! 5. RRE / RTE against the ground truth and the verdict under each named criterion.
 //!
+//! **Density variation** (paper §4.4, "Impact of Density Variation", Table 5):
+//! [`EvalConfig::source_keep_fraction`] keeps a seeded random fraction of every source scan's
+//! raw points before step 1, so one cloud of each pair is sparser than the other.
+//!
 //! FPFH goes through the same voxels and matching as the learned descriptors, but by default
 //! with its own RANSAC recipe ([`EvalConfig::fpfh_ransac`]: the project's FPFH baseline, mutual
 //! filter, `ransac_n` 3, 0.6 m): under the reference's settings its few percent of correct
@@ -267,6 +271,12 @@ pub struct EvalConfig {
     /// Test-time heading search for the learned descriptors ([`HeadingSearch`]); `None` (the
     /// default, the reference protocol) describes each scan once as it is.
     pub heading_search: Option<HeadingSearch>,
+    /// The density study (paper Table 5: "one point cloud out of every pair downsampled"):
+    /// keep this fraction of each source scan's raw points, in (0, 1] \[1\]; `None` (the
+    /// default) keeps every point. The draw is uniform without replacement, seeded by
+    /// `sample_seed` and the frame's identity (so a frame is thinned alike in every pair and
+    /// run), and the kept points stay in scan order. The target scan is never thinned.
+    pub source_keep_fraction: Option<f64>,
 }
 
 /// Test-time heading search: a learned encoder is only as invariant to the heading as its
@@ -333,6 +343,7 @@ impl Default for EvalConfig {
             bin_criterion: NamedCriterion::Normal,
             comparison_ranges: vec![[10.0, 30.0]],
             heading_search: None,
+            source_keep_fraction: None,
         }
     }
 }
@@ -417,6 +428,15 @@ impl EvalConfig {
         if let Some(icp) = &self.icp {
             icp.validate()
                 .map_err(|e| Error::config("icp", "", e.to_string()))?;
+        }
+        if let Some(f) = self.source_keep_fraction
+            && !(f > 0.0 && f <= 1.0)
+        {
+            return Err(Error::config(
+                "source_keep_fraction",
+                f,
+                "must be in (0, 1] (the fraction of each source scan's points kept)",
+            ));
         }
         if let Some(h) = &self.heading_search {
             if h.num_headings < 2 {
@@ -979,7 +999,41 @@ pub trait EvalObserver {
 
 impl EvalObserver for () {}
 
-type FrameKey = (String, u64);
+/// A scan of the list: (sequence, frame, thinned by [`EvalConfig::source_keep_fraction`]).
+type FrameKey = (String, u64, bool);
+
+/// Role index of the source thinning's random stream (beside the sampling's roles 0 and 1).
+const THIN_ROLE: u64 = 7;
+
+/// Loads the scan of `key`, thinned to `fraction` of its points when the key says so.
+fn load_frame(
+    source: &mut dyn PairSource,
+    key: &FrameKey,
+    fraction: Option<f64>,
+    seed: u64,
+) -> std::result::Result<Arc<PointCloud>, String> {
+    let cloud = source.frame(&key.0, key.1)?;
+    match fraction {
+        Some(f) if key.2 && f < 1.0 => {
+            let keep = ((f * cloud.len() as f64).round() as usize).min(cloud.len());
+            let stream = derive(
+                seed,
+                Purpose::Evaluation,
+                &[turn::name_hash(&key.0), key.1, key.1, THIN_ROLE],
+            );
+            let mut idx = apr_cloud::random_indices(
+                cloud.len(),
+                keep,
+                apr_cloud::Sampling::WithoutReplacement,
+                stream,
+            )
+            .map_err(|e| e.to_string())?;
+            idx.sort_unstable();
+            Ok(Arc::new(cloud.select(&idx)))
+        }
+        _ => Ok(cloud),
+    }
+}
 
 /// Evaluates every method on every pair (module docs) and aggregates the records.
 ///
@@ -1040,10 +1094,11 @@ pub fn evaluate_from(
     }
     observer.on_start(pairs.len(), &names);
 
+    let thin = cfg.source_keep_fraction.is_some();
     let mut last_use: HashMap<FrameKey, usize> = HashMap::new();
     for (i, p) in pairs.iter().enumerate() {
-        last_use.insert((p.sequence.clone(), p.t0), i);
-        last_use.insert((p.sequence.clone(), p.t1), i);
+        last_use.insert((p.sequence.clone(), p.t0, thin), i);
+        last_use.insert((p.sequence.clone(), p.t1, false), i);
     }
     type Cached<T> = std::result::Result<Arc<T>, String>;
     let mut frames: HashMap<FrameKey, Cached<PointCloud>> = HashMap::new();
@@ -1076,8 +1131,8 @@ pub fn evaluate_from(
         let truth = source.ground_truth(pair);
         let distance = truth.as_ref().ok().map(|t| t.translation.vector.norm());
         let keys = [
-            (pair.sequence.clone(), pair.t0),
-            (pair.sequence.clone(), pair.t1),
+            (pair.sequence.clone(), pair.t0, thin),
+            (pair.sequence.clone(), pair.t1, false),
         ];
         for (m, method) in methods.iter().enumerate() {
             // One record per estimator: failures before registration are copied to each row.
@@ -1109,7 +1164,9 @@ pub fn evaluate_from(
                         }
                         let cloud = frames
                             .entry(key.clone())
-                            .or_insert_with(|| source.frame(&key.0, key.1))
+                            .or_insert_with(|| {
+                                load_frame(source, key, cfg.source_keep_fraction, cfg.sample_seed)
+                            })
                             .clone();
                         let d = match cloud {
                             Err(e) => Err((
@@ -1161,7 +1218,14 @@ pub fn evaluate_from(
                                     None => {
                                         let cloud = frames
                                             .entry(keys[0].clone())
-                                            .or_insert_with(|| source.frame(&keys[0].0, keys[0].1))
+                                            .or_insert_with(|| {
+                                                load_frame(
+                                                    source,
+                                                    &keys[0],
+                                                    cfg.source_keep_fraction,
+                                                    cfg.sample_seed,
+                                                )
+                                            })
                                             .clone();
                                         let heading =
                                             std::f64::consts::TAU * k as f64 / searched as f64;

@@ -546,7 +546,7 @@ impl EvalReport {
             write!(
             s,
             "\nSettings: estimators {}; RANSAC {}; FPFH's RANSAC {}; graph {}; FPFH's graph {}; \
-             {}; ICP {}; heading search {}. RR counts every pair of the list: a pair that fails \
+             {}; ICP {}; heading search {}{}. RR counts every pair of the list: a pair that fails \
              to load, describe or register is a failure, never dropped.\n\n",
             self.config
                 .estimators
@@ -578,6 +578,12 @@ impl EvalReport {
                  side (their time is in the descriptor and registration columns)",
                 h.num_headings, h.probe_iterations, h.probe_points
             )),
+            self.config
+                .source_keep_fraction
+                .map_or(String::new(), |f| format!(
+                    "; every source scan thinned to {f} of its points (seeded, uniform), the \
+                     target left whole"
+                )),
         );
         let _ = write!(
             s,

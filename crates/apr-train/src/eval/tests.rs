@@ -768,3 +768,39 @@ fn every_estimator_is_a_row_of_its_own() {
         assert!(e.to_string().contains("estimators"), "{e}");
     }
 }
+
+/// The density study's thinning: only the source side loses points, by the fraction asked,
+/// identically in every run; a fraction of 1 is the plain evaluation, and out-of-range
+/// fractions are refused.
+#[test]
+fn source_thinning_reaches_the_source_only() {
+    let pairs = vec![pair(0, 1), pair(0, 2), pair(2, 3)];
+    let run = |fraction: Option<f64>| {
+        let (mut source, _) = fixture();
+        let mut cfg = quick_config();
+        cfg.source_keep_fraction = fraction;
+        evaluate(&[EvalMethod::fpfh()], &pairs, &mut source, &cfg, &mut ()).unwrap()
+    };
+    let whole = run(None);
+    let thin = run(Some(0.25));
+    for (w, t) in whole.records.iter().zip(&thin.records) {
+        let (ws, wt) = (w.num_source_voxels.unwrap(), w.num_target_voxels.unwrap());
+        let (ts, tt) = (t.num_source_voxels.unwrap(), t.num_target_voxels.unwrap());
+        // Frame 2 is the target of the second pair and the source of the third: thinned only
+        // in its source role.
+        assert_eq!(tt, wt, "the target is left whole");
+        assert!(ts < ws * 3 / 4 && ts > ws / 8, "{ts} of {ws} voxels kept");
+    }
+    assert_eq!(
+        timeless(&run(Some(0.25)).records),
+        timeless(&thin.records),
+        "seeded: the same points every run"
+    );
+    assert_eq!(timeless(&run(Some(1.0)).records), timeless(&whole.records));
+    for bad in [0.0, -0.5, 1.5, f64::NAN] {
+        let mut cfg = quick_config();
+        cfg.source_keep_fraction = Some(bad);
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("source_keep_fraction"), "{err}");
+    }
+}
