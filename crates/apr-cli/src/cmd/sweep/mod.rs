@@ -322,10 +322,14 @@ fn stopped(spec: &Path, what: &str) -> anyhow::Error {
     .into()
 }
 
-/// The evaluations to run: (model folder, row name, checkpoint or FPFH, evaluation index).
-fn evaluation_jobs(plan: &Plan, selected: &[usize]) -> Vec<(String, String, Option<usize>, usize)> {
-    let mut jobs: Vec<(String, String, Option<usize>, usize)> = Vec::new();
-    let mut push = |j: (String, String, Option<usize>, usize)| {
+/// An evaluation to run: (model folder, row name, run index or `None` for FPFH, evaluation
+/// index).
+type Job = (String, String, Option<usize>, usize);
+
+/// The evaluations to run.
+fn evaluation_jobs(plan: &Plan, selected: &[usize]) -> Vec<Job> {
+    let mut jobs: Vec<Job> = Vec::new();
+    let mut push = |j: Job| {
         if !jobs.iter().any(|k| k.0 == j.0 && k.3 == j.3) {
             jobs.push(j);
         }
@@ -470,6 +474,85 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         apr_cloud::io::write_atomic(&config_path(&sweep, r), text.as_bytes())?;
     }
+    let state_of = |i: usize| needed.iter().position(|&n| n == i).map(|k| &states[k]);
+    let jobs = evaluation_jobs(&plan, &selected);
+    let num_jobs = jobs.len();
+    // One evaluation (skipped when its marker says it is done with these options).
+    let evaluate = |k: usize, job: &Job| -> anyhow::Result<()> {
+        let (folder, label, run, e) = job;
+        let ev = &plan.evaluations[*e];
+        let out = sweep.join(folder).join(&ev.folder);
+        let mut a: Vec<String> = vec!["eval".into()];
+        match run {
+            Some(i) => {
+                let path = encoder_path(&sweep, &plan.runs[*i], state_of(*i));
+                a.extend([
+                    "--no-fpfh".into(),
+                    "--weights".into(),
+                    format!("{label}={}", path.display()),
+                ]);
+            }
+            None => {
+                // FPFH: the dataset and pose source of the sweep's configs.
+                if let Some(r) = plan.runs.iter().find(|r| r.config.is_some()) {
+                    a.extend([
+                        "--config".into(),
+                        config_path(&sweep, r).display().to_string(),
+                    ]);
+                }
+            }
+        }
+        a.extend(ev.spec.eval_args());
+        a.extend(threads.iter().cloned());
+        a.extend(["--out".into(), out.display().to_string(), "--json".into()]);
+        let marker = out.join("sweep-eval.json");
+        let recorded: Option<Vec<String>> = std::fs::read_to_string(&marker)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+        if recorded.as_ref() == Some(&a) && out.join("report.json").is_file() {
+            return Ok(());
+        }
+        let resume = recorded.is_none() && out.join(super::eval::RECORDS_LOG).is_file();
+        if resume {
+            a.push("--resume".into());
+        }
+        eprintln!(
+            "\n[eval {}/{}] {label} ({folder}) under `{}`{}",
+            k + 1,
+            num_jobs,
+            ev.folder,
+            if resume { ", resuming" } else { "" }
+        );
+        let (code, _) = child(&lock, &a, true)?;
+        if code == crate::stop::EXIT_STOPPED || crate::stop::requested() {
+            write_report(&plan, &sweep, &args.spec, &reused)?;
+            return Err(stopped(&args.spec, &format!("while evaluating `{folder}`")));
+        }
+        if code != 0 {
+            bail!(
+                "evaluating `{folder}` under `{}` failed (exit status {code}; its messages are \
+                     above)",
+                ev.folder
+            );
+        }
+        if resume {
+            a.pop();
+        }
+        apr_cloud::io::write_atomic(&marker, serde_json::to_string(&a)?.as_bytes())?;
+        Ok(())
+    };
+    // FPFH and the models trained earlier first, then each training followed by its
+    // evaluations, the report rewritten after each, so results come in as the sweep runs.
+    let mut k_eval = 0;
+    for (k, job) in jobs.iter().enumerate() {
+        if job.2.is_none_or(|i| !to_train.iter().any(|(t, _)| *t == i)) {
+            evaluate(k, job)?;
+            k_eval += 1;
+        }
+    }
+    if k_eval > 0 {
+        write_report(&plan, &sweep, &args.spec, &reused)?;
+    }
     for (k, &(i, s)) in to_train.iter().enumerate() {
         let r = &plan.runs[i];
         let cfg_path = config_path(&sweep, r);
@@ -528,70 +611,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let idx = needed.iter().position(|n| *n == i).expect("needed");
         done_steps += left_steps[idx].unwrap_or(0);
-    }
-
-    let state_of = |i: usize| needed.iter().position(|&n| n == i).map(|k| &states[k]);
-    let jobs = evaluation_jobs(&plan, &selected);
-    for (k, (folder, label, run, e)) in jobs.iter().enumerate() {
-        let ev = &plan.evaluations[*e];
-        let out = sweep.join(folder).join(&ev.folder);
-        let mut a: Vec<String> = vec!["eval".into()];
-        match run {
-            Some(i) => {
-                let path = encoder_path(&sweep, &plan.runs[*i], state_of(*i));
-                a.extend([
-                    "--no-fpfh".into(),
-                    "--weights".into(),
-                    format!("{label}={}", path.display()),
-                ]);
-            }
-            None => {
-                // FPFH: the dataset and pose source of the sweep's configs.
-                if let Some(r) = plan.runs.iter().find(|r| r.config.is_some()) {
-                    a.extend([
-                        "--config".into(),
-                        config_path(&sweep, r).display().to_string(),
-                    ]);
-                }
+        for (j, job) in jobs.iter().enumerate() {
+            if job.2 == Some(i) {
+                evaluate(j, job)?;
             }
         }
-        a.extend(ev.spec.eval_args());
-        a.extend(threads.iter().cloned());
-        a.extend(["--out".into(), out.display().to_string(), "--json".into()]);
-        let marker = out.join("sweep-eval.json");
-        let recorded: Option<Vec<String>> = std::fs::read_to_string(&marker)
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok());
-        if recorded.as_ref() == Some(&a) && out.join("report.json").is_file() {
-            continue;
-        }
-        let resume = recorded.is_none() && out.join(super::eval::RECORDS_LOG).is_file();
-        if resume {
-            a.push("--resume".into());
-        }
-        eprintln!(
-            "\n[eval {}/{}] {label} ({folder}) under `{}`{}",
-            k + 1,
-            jobs.len(),
-            ev.folder,
-            if resume { ", resuming" } else { "" }
-        );
-        let (code, _) = child(&lock, &a, true)?;
-        if code == crate::stop::EXIT_STOPPED || crate::stop::requested() {
-            write_report(&plan, &sweep, &args.spec, &reused)?;
-            return Err(stopped(&args.spec, &format!("while evaluating `{folder}`")));
-        }
-        if code != 0 {
-            bail!(
-                "evaluating `{folder}` under `{}` failed (exit status {code}; its messages are \
-                 above)",
-                ev.folder
-            );
-        }
-        if resume {
-            a.pop();
-        }
-        apr_cloud::io::write_atomic(&marker, serde_json::to_string(&a)?.as_bytes())?;
+        write_report(&plan, &sweep, &args.spec, &reused)?;
     }
     let written = write_report(&plan, &sweep, &args.spec, &reused)?;
     eprintln!(
