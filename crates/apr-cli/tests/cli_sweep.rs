@@ -256,7 +256,7 @@ fn a_stopped_sweep_resumes_and_a_finished_one_is_not_rerun() {
     let out = sweep(&spec, &runs).output().unwrap();
     let err = text(&out.stderr);
     assert!(out.status.success(), "{err}");
-    assert!(!err.contains("[1/"), "nothing retrained: {err}");
+    assert!(!err.contains("] training `"), "nothing retrained: {err}");
     assert!(!err.contains("[eval "), "nothing re-evaluated: {err}");
     let after = std::fs::read_to_string(root.join("lr-0.1/eval_ratio-1.0/report.json")).unwrap();
     assert_eq!(before, after);
@@ -271,6 +271,24 @@ fn a_stopped_sweep_resumes_and_a_finished_one_is_not_rerun() {
     assert!(out.status.success(), "{err}");
     assert!(err.contains("(2 selected)"), "{err}");
     assert!(!err.contains("lr-0.05"), "{err}");
+
+    // Other evaluation options (the spec edited): the evaluations run again, afresh, and
+    // nothing retrains.
+    std::fs::write(
+        &spec,
+        std::fs::read_to_string(&spec)
+            .unwrap()
+            .replace("ransac_iterations = 2000", "ransac_iterations = 1000"),
+    )
+    .unwrap();
+    let out = sweep(&spec, &runs).output().unwrap();
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("[eval 8/8]") && !err.contains("resuming"),
+        "{err}"
+    );
+    assert!(!err.contains("] training `"), "{err}");
 
     // A second spec with the same base point reuses the trained run instead of training it.
     let other = dir.path().join("other.toml");

@@ -505,14 +505,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         a.extend(ev.spec.eval_args());
         a.extend(threads.iter().cloned());
         a.extend(["--out".into(), out.display().to_string(), "--json".into()]);
+        // `sweep-eval.json`: these options and whether the evaluation finished with them; an
+        // evaluation interrupted under other options (the spec changed) starts afresh.
         let marker = out.join("sweep-eval.json");
-        let recorded: Option<Vec<String>> = std::fs::read_to_string(&marker)
+        let recorded: Option<(Vec<String>, bool)> = std::fs::read_to_string(&marker)
             .ok()
-            .and_then(|t| serde_json::from_str(&t).ok());
-        if recorded.as_ref() == Some(&a) && out.join("report.json").is_file() {
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| {
+                Some((
+                    serde_json::from_value(v["args"].clone()).ok()?,
+                    v["done"].as_bool()?,
+                ))
+            });
+        let same = recorded.as_ref().is_some_and(|(r, _)| *r == a);
+        if same && recorded.as_ref().is_some_and(|(_, d)| *d) && out.join("report.json").is_file() {
             return Ok(());
         }
-        let resume = recorded.is_none() && out.join(super::eval::RECORDS_LOG).is_file();
+        let resume = same && out.join(super::eval::RECORDS_LOG).is_file();
+        let mark = |done: bool| -> anyhow::Result<()> {
+            let v = serde_json::json!({ "args": a, "done": done });
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            apr_cloud::io::write_atomic(&marker, v.to_string().as_bytes())?;
+            Ok(())
+        };
+        mark(false)?;
+        let mut a = a.clone();
         if resume {
             a.push("--resume".into());
         }
@@ -535,10 +552,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 ev.folder
             );
         }
-        if resume {
-            a.pop();
-        }
-        apr_cloud::io::write_atomic(&marker, serde_json::to_string(&a)?.as_bytes())?;
+        mark(true)?;
         Ok(())
     };
     // FPFH and the models trained earlier first, then each training followed by its
