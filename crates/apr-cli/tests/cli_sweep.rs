@@ -305,6 +305,20 @@ fn a_stopped_sweep_resumes_and_a_finished_one_is_not_rerun() {
     assert!(out.status.success(), "{err}");
     assert!(err.contains("trained as"), "{err}");
     assert!(err.contains("training left: 0 steps"), "{err}");
+
+    // The base config edited under finished points: refused, nothing retrained or mixed.
+    let base = dir.path().join("base.toml");
+    std::fs::write(
+        &base,
+        std::fs::read_to_string(&base)
+            .unwrap()
+            .replace("seed = 5", "seed = 6"),
+    )
+    .unwrap();
+    let out = sweep(&spec, &runs).output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("holds a run of another config"), "{err}");
 }
 
 #[test]
@@ -329,4 +343,20 @@ fn specs_that_cannot_run_are_refused_before_anything_trains() {
         .output()
         .unwrap();
     assert!(text(&out.stderr).contains("no axis `momentum`"));
+    // A folder another live process holds (here: this test's pid in the lock).
+    let held = runs.join("tiny-sweep");
+    std::fs::create_dir_all(&held).unwrap();
+    std::fs::write(
+        held.join("sweep.lock"),
+        format!("{{\"pid\": {}, \"child\": null}}", std::process::id()),
+    )
+    .unwrap();
+    let out = sweep(&spec(dir.path(), &data, ""), &runs).output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("is still running"), "{err}");
+    assert!(
+        held.join("sweep.lock").exists(),
+        "another's lock is left alone"
+    );
 }
