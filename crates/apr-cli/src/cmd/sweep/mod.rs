@@ -707,11 +707,11 @@ fn write_report(
     }
     let _ = writeln!(
         md,
-        "Spec: `{}` (copied to `spec.toml`); base config `{}`; mode {:?}; {} points, {} runs \
+        "Spec: `{}` (copied to `spec.toml`); base config `{}`; mode {}; {} points, {} runs \
          (resolved configs in `configs/`). Command: `cargo xtask sweep {}`.\n",
         spec_path.display(),
         plan.spec.base.display(),
-        plan.spec.mode,
+        plan.spec.mode.name(),
         plan.points.len(),
         plan.runs.len(),
         spec_path.display()

@@ -34,6 +34,17 @@ pub enum Mode {
     OneAtATime,
 }
 
+impl Mode {
+    /// The name a spec writes (`grid`, `zip`, `one-at-a-time`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Grid => "grid",
+            Mode::Zip => "zip",
+            Mode::OneAtATime => "one-at-a-time",
+        }
+    }
+}
+
 /// One swept key.
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
