@@ -258,6 +258,62 @@ fn interrupted_and_killed_runs_resume_to_the_uninterrupted_curve() {
     assert!(!md.contains("Partial"), "{md}");
     assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 11);
 
+    // A second interrupt quits at once: sent while a pair is in progress (the first arrived
+    // just after the previous pair was logged, so the next one, about a second long, has just
+    // begun), it ends the process before that pair finishes, with no outputs written.
+    let twice_out = dir.path().join("eval-twice");
+    let mut c = eval(&list, &data, &twice_out);
+    c.arg("--weights")
+        .arg(format!("FCGF={}", encoder.display()))
+        .args(["--no-fpfh", "--heading-search", "12"]);
+    let mut child = c.stderr(Stdio::piped()).spawn().unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line);
+        }
+    });
+    let twice_log = twice_out.join("records.jsonl");
+    let lines = || std::fs::read_to_string(&twice_log).map_or(0, |t| t.lines().count());
+    let start = Instant::now();
+    while lines() < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no pair finished"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let logged = lines();
+    signal(&child, "INT");
+    let mut seen = Vec::new();
+    loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the first interrupt is acknowledged");
+        let ack = line.contains("stopping after this pair");
+        seen.push(line);
+        if ack {
+            break;
+        }
+    }
+    signal(&child, "INT");
+    let status = child.wait().unwrap();
+    seen.extend(rx.try_iter());
+    let err = seen.join("\n");
+    assert_eq!(status.code(), Some(130), "{err}");
+    assert!(err.contains("interrupted twice: quitting now"), "{err}");
+    assert!(!err.contains("--resume"), "no graceful ending: {err}");
+    assert_eq!(
+        lines(),
+        logged,
+        "the pair in progress was not finished: {err}"
+    );
+    assert!(!twice_out.join("report.md").exists(), "{err}");
+
     // SIGINT: the step finishes, a checkpoint is written, the resume command printed, exit 130.
     let mut child = train(&config(dir.path(), "int", &data), &runs)
         .stderr(Stdio::piped())
