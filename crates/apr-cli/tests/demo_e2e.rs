@@ -69,15 +69,20 @@ fn demo_quick_writes_consistent_plausible_tables() {
         methods,
         [
             "FPFH",
+            "FPFH [graph]",
             "FCGF",
+            "FCGF [graph]",
             "FCGF+APR(a)",
+            "FCGF+APR(a) [graph]",
             "FCGF+APR(s)",
-            "FCGF untrained"
+            "FCGF+APR(s) [graph]",
+            "FCGF untrained",
+            "FCGF untrained [graph]"
         ]
     );
     let pairs = apr_data::PairList::read(&out.join("pairs.csv")).unwrap();
     assert_eq!(pairs.pairs.len(), 5, "one pair per bin");
-    assert_eq!(report.records.len(), 5 * 5);
+    assert_eq!(report.records.len(), 5 * 5 * 2);
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(
         parse_records_csv(&csv, "results.csv").unwrap(),
@@ -199,4 +204,57 @@ fn demo_quick_writes_consistent_plausible_tables() {
     png(out.join("rr_vs_distance.png"));
     png(out.join("bev").join("fpfh-best.png"));
     png(out.join("bev").join("fpfh-worst.png"));
+
+    // `--resume` on the finished demo: every frame and pair is kept, nothing is simulated or
+    // evaluated again, and the report's records are the same (costs aside).
+    let again = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_apr"))
+            .args([
+                "demo",
+                "--quick",
+                "--random-init",
+                "--threads",
+                "2",
+                "--resume",
+            ])
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .current_dir(dir.path())
+            .env_remove("APR_MODELS")
+            .output()
+            .unwrap()
+    };
+    let run = again(&[]);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(stdout.contains("simulated 0 frames"), "{stdout}");
+    assert!(stdout.contains("resuming: 5 of the 5 pairs"), "{stdout}");
+    let resumed =
+        EvalReport::from_json(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let costless = |r: &EvalReport| -> Vec<_> {
+        r.records
+            .iter()
+            .map(|x| {
+                (
+                    x.method.clone(),
+                    x.t0,
+                    x.t1,
+                    x.status,
+                    x.estimate,
+                    x.num_inliers,
+                )
+            })
+            .collect()
+    };
+    assert_eq!(costless(&resumed), costless(&report));
+    // Other options than the folder's: refused, naming the setting.
+    let run = again(&["--ransac-iterations", "1000"]);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("`ransac_iterations` differs"), "{stderr}");
 }

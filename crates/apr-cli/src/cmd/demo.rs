@@ -21,12 +21,19 @@
 //!    `OUT/pairs.csv`.
 //! 4. Evaluates FPFH, FCGF (`models/fcgf-synth.safetensors`), FCGF+APR(a)
 //!    (`models/fcgf-apr-a-synth.safetensors`) and FCGF+APR(s)
-//!    (`models/fcgf-apr-s-synth.safetensors`) exactly as `apr eval` does, with the reference's
-//!    RANSAC budget of 4 000 000 hypotheses (`--quick`: 1 000 000; `--ransac-iterations`
-//!    sets another), and writes `OUT/report.md`, `OUT/results.csv`, `OUT/report.json`,
+//!    (`models/fcgf-apr-s-synth.safetensors`) exactly as `apr eval --estimator ransac,graph`
+//!    does: each with the reference's RANSAC, budget 4 000 000 hypotheses (`--quick`:
+//!    1 000 000; `--ransac-iterations` sets another), and with the correspondence-graph
+//!    estimator on the same matches (rows `NAME [graph]`); writes `OUT/report.md`, `OUT/results.csv`, `OUT/report.json`,
 //!    `OUT/rr_vs_distance.png` and `OUT/bev/`. Most hypotheses fail the EdgeLength checker
 //!    before any fit, so the budget costs about 1.5 s per pair on 2 cores (release build).
 //! 5. Prints Table 3 (RR per distance bin, normal criterion) and Table 1.
+//!
+//! **Stopping and resuming.** The first Ctrl-C lets the pair in progress finish and writes
+//! every output for the pairs done, marked partial. `apr demo --resume` (same options, same
+//! `--out`) keeps the frames already simulated and the pairs already evaluated
+//! (`OUT/records.jsonl`, as `apr eval --resume`) and ends with the report of an uninterrupted
+//! demo; it refuses a folder whose settings differ.
 //!
 //! The models are encoder checkpoints written by `apr train` from `configs/fcgf-synth.toml`,
 //! `configs/fcgf-apr-a-synth.toml` and `configs/fcgf-apr-s-synth.toml`. They are looked up, in
@@ -66,6 +73,12 @@ pub const MODELS: [(&str, &str, &str); 3] = [
         "fcgf-apr-s-synth.safetensors",
         "configs/fcgf-apr-s-synth.toml",
     ),
+];
+/// The global estimators, each a row per method: the reference's RANSAC and the
+/// correspondence graph on the same matches.
+pub const ESTIMATORS: [apr_register::EstimatorKind; 2] = [
+    apr_register::EstimatorKind::Ransac,
+    apr_register::EstimatorKind::Graph,
 ];
 /// The distance bins \[m\].
 pub const BINS: [[f64; 2]; 5] = [
@@ -110,6 +123,10 @@ pub struct Args {
     /// Worker threads (default: rayon's default).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Continue the demo that `--out` holds (stopped or killed): its simulated frames and
+    /// evaluated pairs are kept. The other options must be the same.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 /// `count` pairs evenly spread over the drive, each representative of its bin: the list (in
@@ -279,8 +296,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         methods.len()
     );
 
-    // 3: simulate the frames the pairs use.
+    // 3: simulate the frames the pairs use (on --resume, those not yet written: a scan's
+    // label file is written, atomically, after its points).
     let data = args.out.join("data");
+    let labels = data.join("sequences").join(&folder).join("labels");
+    let frames: Vec<usize> = if args.resume {
+        let missing: Vec<usize> = frames
+            .iter()
+            .copied()
+            .filter(|f| !labels.join(format!("{f:06}.label")).is_file())
+            .collect();
+        println!(
+            "resuming: {} of the {} frames are simulated already",
+            frames.len() - missing.len(),
+            frames.len()
+        );
+        missing
+    } else {
+        frames
+    };
     let bar = ProgressBar::new(frames.len() as u64).with_style(
         ProgressStyle::with_template(
             "simulate [{bar:30}] {pos}/{len} frames {elapsed_precise} ETA {eta}",
@@ -327,8 +361,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ));
     }
     let list = PairList::new(comments, pairs);
-    // A report of an earlier demo must not sit beside this one's pairs if this one stops.
-    super::eval::remove_outputs(&args.out)?;
+    let settings = serde_json::json!({
+            "job": "demo",
+            "seed": args.seed,
+            "sequence": args.sequence,
+            "pairs": list.pairs.iter().map(|p| format!("{},{},{}", p.sequence, p.t0, p.t1)).collect::<Vec<_>>(),
+            "methods": methods.iter().map(|m| m.name.clone()).collect::<Vec<_>>(),
+            "models": models.iter().map(|(n, p)| format!("{n}={}", p.display())).collect::<Vec<_>>(),
+            "ransac_iterations": iterations,
+            "estimators": ESTIMATORS.iter().map(|k| k.name()).collect::<Vec<_>>(),
+    });
+    let log_path = args.out.join(super::eval::RECORDS_LOG);
+    let done = if args.resume && log_path.is_file() {
+        super::eval::read_log(&log_path, &settings)?
+    } else {
+        // A report of an earlier demo must not sit beside this one's pairs if this one stops.
+        super::eval::remove_outputs(&args.out)?;
+        Default::default()
+    };
+    let mut log = super::eval::RecordLog::open(&log_path, &settings, &done)?;
     let pairs_csv = args.out.join("pairs.csv");
     list.write(&pairs_csv)
         .with_context(|| format!("writing {}", pairs_csv.display()))?;
@@ -343,22 +394,49 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let mut cfg = EvalConfig::default();
     cfg.ransac.max_iterations = iterations;
+    cfg.estimators = ESTIMATORS.to_vec();
     cfg.bins = BINS.to_vec();
     cfg.bin_criterion = NamedCriterion::Normal;
     let t = Instant::now();
     let mut source = DatasetSource::new(&dataset);
     crate::stop::install("after this pair")?;
+    if !done.is_empty() {
+        println!(
+            "resuming: {} of the {} pairs are in {}",
+            done.len(),
+            list.pairs.len(),
+            log_path.display()
+        );
+    }
     let mut progress = Progress::new("evaluate");
-    let report = apr_train::eval::evaluate(&methods, &list.pairs, &mut source, &cfg, &mut progress);
+    let report = {
+        let mut observer = super::eval::Logged {
+            progress: &mut progress,
+            log: &mut log,
+            reused: done.len(),
+        };
+        apr_train::eval::evaluate_from(
+            &methods,
+            &list.pairs,
+            &mut source,
+            &cfg,
+            &mut observer,
+            &done,
+        )
+    };
     progress.finish();
     let report: EvalReport = report?;
+    if let Some(e) = log.error.take() {
+        return Err(e);
+    }
     let eval_s = t.elapsed().as_secs_f64();
     let model_args: Vec<String> = models
         .iter()
         .map(|(n, p)| format!("--weights \"{n}={}\"", p.display()))
         .collect();
     let reproduce = format!(
-        "apr eval {} --pairs {} --dataset {} --ransac-iterations {iterations}{} --out {}",
+        "apr eval {} --pairs {} --dataset {} --ransac-iterations {iterations} --estimator \
+         ransac,graph{} --out {}",
         model_args.join(" "),
         pairs_csv.display(),
         data.display(),
@@ -410,7 +488,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if report.is_partial() {
         return Err(crate::stop::Stopped(format!(
             "stopped after {} of the {} pairs (the tables above and report.md, marked partial, \
-             cover those); run `apr demo` again for the whole evaluation",
+             cover those); continue with `apr demo --resume` and the same options",
             report.num_pairs_done(),
             report.num_pairs_listed
         ))

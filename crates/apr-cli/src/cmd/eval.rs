@@ -1039,14 +1039,14 @@ pub const RECORDS_LOG: &str = "records.jsonl";
 
 /// One line of [`RECORDS_LOG`] after the settings line.
 #[derive(serde::Serialize, serde::Deserialize)]
-struct LoggedPair {
+pub(crate) struct LoggedPair {
     pair_index: usize,
     records: Vec<PairRecord>,
 }
 
 /// Reads the records of an earlier evaluation with the same `settings` (its first line); a
 /// torn last line (a kill while writing) is dropped.
-fn read_log(
+pub(crate) fn read_log(
     path: &Path,
     settings: &serde_json::Value,
 ) -> anyhow::Result<BTreeMap<usize, Vec<PairRecord>>> {
@@ -1111,16 +1111,16 @@ pub fn remove_outputs(dir: &Path) -> anyhow::Result<()> {
 }
 
 /// The append-only record log of a running evaluation.
-struct RecordLog {
+pub(crate) struct RecordLog {
     file: std::fs::File,
     path: PathBuf,
-    error: Option<anyhow::Error>,
+    pub(crate) error: Option<anyhow::Error>,
 }
 
 impl RecordLog {
     /// Rewrites `path` with the settings line and the `done` records (a clean file to append
     /// to), then opens it for appending.
-    fn open(
+    pub(crate) fn open(
         path: &Path,
         settings: &serde_json::Value,
         done: &BTreeMap<usize, Vec<PairRecord>>,
@@ -1168,11 +1168,11 @@ impl RecordLog {
 }
 
 /// [`Progress`] plus the record log; stops at an interrupt or a log write error.
-struct Logged<'a> {
-    progress: &'a mut Progress,
-    log: &'a mut RecordLog,
+pub(crate) struct Logged<'a> {
+    pub(crate) progress: &'a mut Progress,
+    pub(crate) log: &'a mut RecordLog,
     /// Pairs done by an earlier run (counted on the bar from the start).
-    reused: usize,
+    pub(crate) reused: usize,
 }
 
 impl EvalObserver for Logged<'_> {
