@@ -1,4 +1,4 @@
-//! APC construction (method-spec §5.5; paper §3.2 "APG").
+//! APC construction (paper §4.1 "APG"; FCGF_APR `lib/complement_data_loader.py`).
 //!
 //! Per key frame `k` with non-key frames `n_1..n_2ψ` ([`crate::select_non_key_frames`]):
 //!

@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
-/// How the concatenated, cropped non-key frames are voxelized (method-spec §5.5 step 7).
+/// How the concatenated, cropped non-key frames are voxelized (docs/REFERENCES.md, the APC row).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Voxelization {
@@ -19,7 +19,7 @@ pub enum Voxelization {
     None,
 }
 
-/// Centre of the crop sphere (method-spec §5.5 step 5).
+/// Centre of the crop sphere (docs/REFERENCES.md, the APC row).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CropCenter {
@@ -28,13 +28,13 @@ pub enum CropCenter {
     SensorOrigin,
     /// The key frame's centroid, radius = `max ‖p − centroid‖` over the key frame: what FCGF_APR
     /// KITTI ends up doing because its hard-coded `test_augmentation` centres the key frame
-    /// before the crop (method-spec §5.15 quirk 1). Kept as the faithful option; the small
+    /// before the crop (quirk 1 of docs/REFERENCES.md). Kept as the faithful option; the small
     /// random rotation of that augmentation does not change distances to the centroid, so it
     /// belongs to training augmentation, not here.
     KeyCentroid,
 }
 
-/// The random rotation of the robustness study (paper §4.4, "N_disturb").
+/// The random rotation of the robustness study (paper §5, "Robustness Analysis", Table 4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Disturbance {
@@ -42,15 +42,16 @@ pub enum Disturbance {
     AxisAngle,
     /// The reference code's `mutate_neighbour_percentage`: three Euler angles, each
     /// ~ U[−π, π), composed as `Rz(γ)·Ry(β)·Rx(α)` (intrinsic z-y′-x″; whether the reference
-    /// composes intrinsically or extrinsically is UNVERIFIED, method-spec §5.5 step 2).
+    /// composes intrinsically or extrinsically is not settled; docs/REFERENCES.md, the N_disturb
+    /// row).
     EulerZyx,
 }
 
 /// Every parameter that affects an aggregated point cloud.
 ///
-/// Defaults: the paper's ψ = 3, α = 10 m (§4, "We set default parameters as ψ = 3 and α = 10"),
-/// the 0.3 m voxel of all KITTI/nuScenes experiments, FCGF_APR's voxelization and the crop
-/// about the LiDAR origin (method-spec §5.5), no disturbance.
+/// Defaults: the paper's ψ = 3, α = 10 m (§5, "We set default parameters as ψ = 3 and
+/// α = 10"), the 0.3 m voxel of all KITTI/nuScenes experiments, FCGF_APR's voxelization and
+/// the crop about the LiDAR origin (docs/REFERENCES.md, the APC row), no disturbance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AggregateConfig {
@@ -62,7 +63,7 @@ pub struct AggregateConfig {
     /// `complement_pair_dist` (FCGF_APR scripts: 10).
     pub spacing: f64,
     /// The search window on each side \[frames\]; `None` = the reference's `10·ψ·α` (the metre
-    /// value read as a frame count, method-spec §5.4).
+    /// value read as a frame count, as FCGF_APR's `_get_complement_frames` does).
     pub window_frames: Option<usize>,
     /// Voxel edge \[m\] (all KITTI/nuScenes experiments: 0.3).
     pub voxel_size: f32,
@@ -106,7 +107,7 @@ impl AggregateConfig {
     }
 
     /// N_disturb for the reference's `mutate_neighbour_percentage` p: `int(p · 2ψ)` frames
-    /// (method-spec §5.5 step 2; `train_apr_nuscenes.sh` sets 0.9, method-spec §5.15 item 13).
+    /// (FCGF_APR's loader; `train_apr_nuscenes.sh` sets 0.9, quirk 13 of docs/REFERENCES.md).
     pub fn num_disturbed_for_fraction(&self, fraction: f64) -> usize {
         if fraction.is_finite() && fraction > 0.0 {
             ((fraction * (2 * self.num_per_side) as f64) as usize).min(2 * self.num_per_side)

@@ -3,7 +3,7 @@
 //! N of the 2ψ non-key frames get a random rotation composed on the right of their pose,
 //! `world_from_frame · R`, i.e. a rotation about the frame's own LiDAR origin, before they are
 //! aligned into the key frame. This simulates APG failing to align some frames. The reference
-//! code (`mutate_neighbour_percentage`, method-spec §5.5 step 2) does the same with Euler
+//! code (FCGF_APR's `mutate_neighbour_percentage`, docs/REFERENCES.md) does the same with Euler
 //! angles; see [`Disturbance`].
 //!
 //! The stream is ChaCha8 seeded with the configured seed, on the stream numbered by the key

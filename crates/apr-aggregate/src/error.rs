@@ -31,7 +31,8 @@ pub enum Error {
         /// Number of frames.
         num_frames: usize,
     },
-    /// The key frame lacks ψ non-key frames farther than i·α on one side (method-spec §5.4).
+    /// The key frame lacks ψ non-key frames farther than i·α on one side (as FCGF_APR's
+    /// `_get_complement_frames` rejects it).
     #[error(
         "frame {index} of `{sequence}` has no complete neighbourhood of {num_per_side} non-key \
          frames per side spaced {spacing} m within {window_frames} frames"

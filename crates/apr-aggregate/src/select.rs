@@ -1,4 +1,4 @@
-//! Non-key-frame selection (method-spec §5.4, the reference's `_get_complement_frames`).
+//! Non-key-frame selection (FCGF_APR's `_get_complement_frames`, `lib/complement_data_loader.py`).
 //!
 //! For a key frame `k` with LiDAR centre `c_k` and `R = ψ·α`:
 //!

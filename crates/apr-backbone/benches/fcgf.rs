@@ -1,4 +1,4 @@
-//! Criterion benches of the FCGF encoder on a real KITTI frame at 0.3 m (method-spec §3.2):
+//! Criterion benches of the FCGF encoder on a real KITTI frame at 0.3 m (FCGF's KITTI voxel):
 //! ResUNetBN2C 32-d forward (evaluation mode, kernel maps built from scratch each time, as for
 //! every new scan) and forward + backward (training mode, loss `Σ F ⊙ G`).
 //!

@@ -1,6 +1,6 @@
 //! The FCGF encoder: the residual sparse U-Net family `ResUNet2` of FCGF (Choy et al., ICCV
-//! 2019) that APR trains as its encoder (method-spec §3.1; APR paper §3, the "encoder" of
-//! Eq. 1), built on `apr-sparse`.
+//! 2019) that APR trains as its encoder (FCGF `model/resunet.py`; APR paper §4, "Key-frame
+//! Feature Extraction"), built on `apr-sparse`.
 //!
 //! One [`FcgfConfig`] describes the family; [`Preset`] gives the two variants in use:
 //! * `ResUNetBN2C` (FCGF on KITTI): channels 32-64-128-256, transposed 64-64-64-128, first
@@ -8,14 +8,14 @@
 //! * `ResUNetFatBN` (APR's scripts): transposed 128-128-128-256, 32-d or 128-d output
 //!   (14 964 480 parameters at 32-d).
 //!
-//! The layer list is method-spec §3.1's table: four encoder stages (a convolution, batch norm,
-//! a residual [`BasicBlock`]; stride 2 from the second on), three transposed-convolution
-//! decoder stages each concatenated (`ME.cat(decoder, skip)`) with the encoder output of the
-//! same stride, a pointwise `conv1_tr` + ReLU, and a pointwise `final` convolution — the only
-//! one with a bias — followed by per-point L2 normalisation. Variable names are FCGF's
-//! `state_dict` keys (`conv1.kernel`, `block1.norm2.bn.running_var`, `final.bias`, …) and
-//! kernels use MinkowskiEngine's layout and offset order, so converted FCGF weights load with
-//! `apr_sparse::checkpoint::load`.
+//! The layer list is that of FCGF's `ResUNet2` (`model/resunet.py`): four encoder stages (a
+//! convolution, batch norm, a residual [`BasicBlock`]; stride 2 from the second on), three
+//! transposed-convolution decoder stages each concatenated (`ME.cat(decoder, skip)`) with the
+//! encoder output of the same stride, a pointwise `conv1_tr` + ReLU, and a pointwise `final`
+//! convolution — the only one with a bias — followed by per-point L2 normalisation. Variable
+//! names are FCGF's `state_dict` keys (`conv1.kernel`, `block1.norm2.bn.running_var`,
+//! `final.bias`, …) and kernels use MinkowskiEngine's layout and offset order, so converted FCGF
+//! weights load with `apr_sparse::checkpoint::load`.
 
 use apr_sparse::functional::{add_relu, cat, l2_normalize, relu};
 use apr_sparse::{BatchNorm, BatchNormConfig, ConvSpec, SparseConv3d, SparseTensor};
@@ -75,7 +75,7 @@ impl std::str::FromStr for Preset {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FcgfConfig {
-    /// Input feature channels \[1\]; FCGF feeds one constant-one channel (method-spec §3.2).
+    /// Input feature channels \[1\]; FCGF feeds one constant-one channel (`lib/data_loaders.py`).
     pub in_channels: usize,
     /// Encoder channels `C1..C4` of the strides 1, 2, 4, 8 \[1\].
     pub channels: [usize; 4],
@@ -99,7 +99,7 @@ pub struct FcgfConfig {
 
 impl Default for FcgfConfig {
     /// `ResUNetFatBN` with 32-d output, as `FCGF_APR/scripts/train_fcgf_kitti.sh` trains it
-    /// (method-spec §1: APR's encoder is FatBN; its APR script's `MODEL_N_OUT` default is 128
+    /// (APR's encoder is FatBN, docs/REFERENCES.md; its APR script's `MODEL_N_OUT` default is 128
     /// while the README's model paths say 32 — set `out_channels` for the other).
     fn default() -> Self {
         FcgfConfig::preset(Preset::ResUNetFatBN, 32)
@@ -108,7 +108,7 @@ impl Default for FcgfConfig {
 
 impl FcgfConfig {
     /// A preset with the given descriptor dimension; input 1 channel, first kernel 5, BN
-    /// momentum 0.05 and ε 1e-5, normalised output (method-spec §3.1).
+    /// momentum 0.05 and ε 1e-5, normalised output (FCGF `config.py`, `model/common.py`).
     pub fn preset(preset: Preset, out_channels: usize) -> FcgfConfig {
         let tr_channels = match preset {
             Preset::ResUNetBN2C => [64, 64, 64, 128],

@@ -1,7 +1,8 @@
 //! Criterion benches of apr-cloud on a real KITTI frame (`../shared/data/kitti-00`, frame 0,
 //! about 124k points): `.bin` read, quantization and centroid downsampling at 0.3 m, and 1-NN
 //! of 100k queries against the frame including the tree build. Medians go to
-//! docs/PERFORMANCE.md beside the peers measured by `../shared/peers/bench_micro.py`.
+//! docs/PERFORMANCE.md beside the peers of the micro-benchmark script (voxelization and 1-NN in
+//! Open3D, small_gicp, kiss-icp and scipy: docs/REFERENCES.md, 'Peer benchmarks').
 //! `io_benches`: PLY binary encode and read, PCD binary (and LZF-compressed) read and
 //! `io::read` of the `.bin` itself, on the same frame (files in a temporary folder, so reads
 //! come from the page cache; encoding is timed in memory because `io::write` ends in an fsync

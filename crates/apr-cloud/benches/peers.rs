@@ -1,8 +1,9 @@
-//! The inputs of `../shared/peers/bench_micro.py`, for a ratio against Open3D, small_gicp and
-//! kiss-icp measured in the same session: 120k points drawn from the synthetic street scan
-//! `$PEERS_ROOT/data/s00_d10/target.bin` and 100k queries from the ground-truth-aligned
-//! `source.bin` (written by `gen_pairs.py`). The draw uses ChaCha8, not numpy's generator, so the
-//! subsets differ from the peers' but have the same sizes and come from the same scans.
+//! The inputs of the peers' micro-benchmark script (`bench_micro.py`, docs/REFERENCES.md 'Peer
+//! benchmarks'), for a ratio against Open3D, small_gicp and kiss-icp measured in the same
+//! session: 120k points drawn from the synthetic street scan `$PEERS_ROOT/data/s00_d10/target.bin`
+//! and 100k queries from the ground-truth-aligned `source.bin` (written by `gen_pairs.py`). The
+//! draw uses ChaCha8, not numpy's generator, so the subsets differ from the peers' but have the
+//! same sizes and come from the same scans.
 //!
 //! Run: `PEERS_ROOT=/work/peers-work cargo bench -p apr-cloud --bench peers`.
 

@@ -5,7 +5,7 @@
 //! * [`io`]: KITTI `.bin`, nuScenes `.pcd.bin`, PLY, PCD and `.npy`; the only module that
 //!   touches the file system.
 //! * [`voxel`]: MinkowskiEngine-style quantization and Open3D-style centroid downsampling
-//!   (method-spec §3.2, §9).
+//!   (the two voxelization rows of docs/REFERENCES.md).
 //! * [`KdTree`]: exact k-NN, radius and hybrid search (a Morton-ordered radix tree), single and
 //!   batched.
 //! * [`overlap_ratio`]: the overlap of two clouds under a transform (LoKITTI selection).

@@ -1,4 +1,5 @@
-//! Voxelization in the two flavours the reference code uses (method-spec §3.2 and §9).
+//! Voxelization in the two flavours the reference code uses (docs/REFERENCES.md, 'Protocol by
+//! protocol': the two voxelization rows).
 //!
 //! * [`quantize`]: sparse quantization as MinkowskiEngine's `sparse_quantize(xyz / v)` does it
 //!   for FCGF and FCGF_APR. Integer coordinates are `floor(p / v)` (computed in `f32`, as numpy

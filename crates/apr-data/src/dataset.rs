@@ -229,7 +229,7 @@ impl std::str::FromStr for Split {
 /// The sequences of each split.
 ///
 /// Default: KITTI odometry as FCGF, Predator and APR use it (`config/{train,val,test}_kitti.txt`):
-/// train 00–05, val 06–07, test 08–10 (method-spec §3.3, §6).
+/// train 00–05, val 06–07, test 08–10 (docs/REFERENCES.md, the KITTI splits row).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Splits {

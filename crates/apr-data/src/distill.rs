@@ -1,6 +1,6 @@
 //! Pair distillation: which frame pairs of a sequence form a registration benchmark.
 //!
-//! # APR's rule for a distance range [d1, d2] (method-spec §5.3, `prepare_kitty_ply`)
+//! # APR's rule for a distance range [d1, d2] (FCGF_APR `prepare_kitty_ply`)
 //!
 //! With `R = ψ·α` and LiDAR centres `c_i`:
 //!
@@ -31,14 +31,14 @@
 //! (`nxt == curr`), the reference would emit the pair `(curr, curr)`; this crate treats it as a
 //! failed iteration (`curr += 1`). It cannot happen on KITTI (≤ 3 m per frame, d ≥ 5 m).
 //!
-//! # FCGF / Predator's fixed 10 m rule (method-spec §3.3, `KITTINMPairDataset`)
+//! # FCGF / Predator's fixed 10 m rule (FCGF `KITTINMPairDataset`)
 //!
 //! From frame 0: `j` = first frame in `(curr, curr + 100)` farther than 10 m; none ⇒
 //! `curr += 1`; else emit `(curr, j − 1)` and continue at `j`. The distances are between the
-//! camera-0 centres of the official poses; the pair `(8, 15, 58)` is removed. (method-spec §3.3
-//! says the reference "re-tests a stale `next`" when nothing is beyond 10 m; reading the code,
-//! `next_time` is reassigned to the empty `np.where` result first, and `empty_array in inames`
-//! is false, so no stale pair is ever emitted: there is no quirk to reproduce.)
+//! camera-0 centres of the official poses; the pair `(8, 15, 58)` is removed. (The loop looks
+//! as if it re-tested a stale `next` when nothing is beyond 10 m; in the code, `next_time` is
+//! first reassigned to the empty `np.where` result, and `empty_array in inames` is false, so no
+//! stale pair is ever emitted: there is no quirk to reproduce.)
 
 use apr_aggregate::select_non_key_frames;
 use rand::{RngExt, SeedableRng};
@@ -65,14 +65,15 @@ pub enum Step {
     AfterPartner,
     /// `curr = t0 + s`, the "constant distance between t0s" variant of the same author's
     /// GCL-KPConv/EYOC loaders (`curr += 11`), which the LoKITTI list's stride-11 t0 lattice
-    /// reflects (method-spec §5.14).
+    /// reflects (docs/REFERENCES.md, the row on how the low-overlap lists were made).
     Fixed(usize),
 }
 
 /// APR's pair distillation for a distance range (module docs).
 ///
 /// Defaults: APR's pre-training range [5, 20] m with ψ = 3, α = 10 m, the reference start and
-/// step, seed 0 (FCGF_APR `scripts/train_apr_kitti.sh`; method-spec §5.3, §5.10).
+/// step, seed 0 (FCGF_APR `scripts/train_apr_kitti.sh`; the pre-training range of the paper's
+/// §5, "Training Strategy").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AprPairConfig {

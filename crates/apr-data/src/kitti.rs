@@ -1,5 +1,5 @@
-//! KITTI odometry / SemanticKITTI text files: poses, calibration, timestamps (method-spec §3.3,
-//! §5.2).
+//! KITTI odometry / SemanticKITTI text files: poses, calibration, timestamps (FCGF
+//! `lib/data_loaders.py`, FCGF_APR `lib/complement_data_loader.py`).
 //!
 //! * `poses.txt` (SemanticKITTI, `sequences/NN/`) and `poses/NN.txt` (official odometry ground
 //!   truth): one row-major 3×4 matrix `world_from_cam0` per line, 12 numbers.
@@ -18,7 +18,7 @@ use apr_cloud::{Pose, pose_from_rows, pose_to_rows};
 use crate::{Error, Result};
 
 /// The velodyne→cam0 matrix FCGF and Predator hard-code for every KITTI sequence (the KITTI
-/// raw 2011_09_26 calibration; method-spec §3.3). Row-major 3×4.
+/// raw 2011_09_26 calibration; FCGF `lib/data_loaders.py`). Row-major 3×4.
 pub const FCGF_CAM_FROM_VELO: [[f64; 4]; 3] = [
     [7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
     [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],

@@ -1,4 +1,5 @@
-//! Datasets and pair protocols of APR (Liu et al., IJCAI 2023, §4; method-spec §3.3, §5.2–§5.5, §6).
+//! Datasets and pair protocols of APR (Liu et al., IJCAI 2023, §5; the upstream file of each
+//! protocol is in docs/REFERENCES.md).
 //!
 //! * [`Dataset`] / [`Sequence`]: KITTI odometry, SemanticKITTI and synthetic sequences
 //!   (`sequences/NN/{velodyne, poses.txt, calib.txt, times.txt, labels}`), with LiDAR poses

@@ -1,5 +1,6 @@
 //! The LoKITTI / LoNuScenes recipe: distance-range candidates, then the ≤ 30 % overlap filter
-//! (paper §4; method-spec §5.14).
+//! (paper §5, "Distant Point Cloud Datasets"; docs/REFERENCES.md, the row on how the
+//! low-overlap lists were made).
 //!
 //! The published LoKITTI list (545 pairs over KITTI 08–10) is three passes over the test
 //! sequences; within a pass all `t0` lie on a stride-11 lattice whose residues fit starting

@@ -1,5 +1,6 @@
 //! nuScenes v1.0: the native tables, the KITTI-style conversion the APR reference trains on, and
-//! the reference's axis convention (method-spec §5.2, §6).
+//! the reference's axis convention (APR `resources/export_kitti_minimal.py`; docs/REFERENCES.md,
+//! the nuScenes row).
 //!
 //! # Native tables
 //!
@@ -29,7 +30,8 @@
 //! that the KITTI reader reads it unchanged, `poses.txt` with the same LiDAR poses, a
 //! `calib.txt` whose `Tr` is the identity, and `times.txt` (seconds since the first sweep).
 //! Which logs form which split is the caller's choice (the devkit's split lists are not
-//! reproduced here; the reference's test split is UNVERIFIED, method-spec §5.2).
+//! reproduced here; how the reference made its test split is not known, see the nuScenes row
+//! of docs/REFERENCES.md).
 
 use std::collections::HashMap;
 use std::fmt;

@@ -1,11 +1,12 @@
 //! Overlap ratios of ground-truth-aligned pairs, and the low-overlap selection of LoKITTI /
-//! LoNuScenes (paper §4: "pairs with ≤ 30 % overlap, following 3DLoMatch").
+//! LoNuScenes (paper §5: "pairs with ≤ 30 % overlap, following 3DLoMatch").
 //!
 //! # The formula, and why
 //!
-//! The published lists come without the code that computed their overlaps (method-spec §5.14),
-//! so the formula is a choice. The default ([`OverlapConfig::default`]) is FCGF's
-//! `compute_overlap_ratio(pcd0, pcd1, T, voxel)` (`util/pointcloud.py`) at the KITTI voxel:
+//! The published lists come without the code that computed their overlaps (docs/REFERENCES.md,
+//! the row on how the low-overlap lists were made), so the formula is a choice. The default
+//! ([`OverlapConfig::default`]) is FCGF's `compute_overlap_ratio(pcd0, pcd1, T, voxel)`
+//! (`util/pointcloud.py`) at the KITTI voxel:
 //!
 //! 1. both scans are voxel-downsampled at `v = 0.3 m` (Open3D centroids);
 //! 2. the source is mapped into the target by the ground truth `T = P(t1)⁻¹ · P(t0)`;

@@ -165,7 +165,7 @@ impl PairList {
 
     /// Every `step`-th pair (from the first), at most `max` of them, with a comment recording
     /// it: the reference's reduction of the nuScenes training list, `files[::3][:1200]`
-    /// (method-spec §5.3). `step` 0 is treated as 1.
+    /// (FCGF_APR `lib/complement_data_loader.py`). `step` 0 is treated as 1.
     pub fn every_nth(&self, step: usize, max: usize) -> PairList {
         let step = step.max(1);
         let idx: Vec<usize> = (0..self.pairs.len()).step_by(step).take(max).collect();

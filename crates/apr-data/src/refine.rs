@@ -1,5 +1,5 @@
-//! FCGF's ICP refinement of KITTI pair ground truth (method-spec §3.3), with a cache of refined
-//! poses.
+//! FCGF's ICP refinement of KITTI pair ground truth (FCGF `lib/data_loaders.py`), with a cache
+//! of refined poses.
 //!
 //! The official odometry poses drift; FCGF and Predator therefore refine each pair's relative
 //! pose by ICP before using it as ground truth:
@@ -13,14 +13,15 @@
 //!    giving `T_icp`;
 //! 4. the refined pose is `T_icp · M`.
 //!
-//! **Quirk (method-spec §5.15 item 8).** FCGF composes `M @ T_icp` instead. Since `T_icp` was
-//! estimated on points already mapped by `M`, only `T_icp · M` maps source points onto the
-//! target; `M · T_icp` applies the correction in the wrong frame (the two agree only when `M`'s
-//! rotation is the identity). [`Composition::IcpAfterPrior`] is the default;
-//! [`Composition::FcgfPriorAfterIcp`] reproduces FCGF's cached ground truth.
+//! **Quirk 8 (docs/REFERENCES.md, 'Reference quirks by number').** FCGF composes `M @ T_icp`
+//! instead. Since `T_icp` was estimated on points already mapped by `M`, only `T_icp · M` maps
+//! source points onto the target; `M · T_icp` applies the correction in the wrong frame (the
+//! two agree only when `M`'s rotation is the identity). [`Composition::IcpAfterPrior`] is the
+//! default; [`Composition::FcgfPriorAfterIcp`] reproduces FCGF's cached ground truth.
 //!
-//! APR itself uses the SemanticKITTI poses without ICP for every paper result (method-spec
-//! §5.2); this refinement is for FCGF/Predator-style benchmarks on the official poses.
+//! APR itself uses the SemanticKITTI poses without ICP for every paper result (paper §5;
+//! docs/REFERENCES.md, APR's poses); this refinement is for FCGF/Predator-style benchmarks on
+//! the official poses.
 
 use std::path::{Path, PathBuf};
 

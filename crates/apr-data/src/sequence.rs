@@ -16,7 +16,8 @@ use crate::frame_cache::FrameCache;
 use crate::kitti::{FCGF_CAM_FROM_VELO, lidar_poses, read_calib_tr, read_poses, read_times};
 use crate::{Error, Result};
 
-/// Where a KITTI-layout sequence's poses come from (method-spec §5.2).
+/// Where a KITTI-layout sequence's poses come from (docs/REFERENCES.md: APR's poses, FCGF's
+/// KITTI pairs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PoseSource {

@@ -1,8 +1,9 @@
 //! Criterion benches of APR's reconstruction path:
 //! * Chamfer distance forward + backward at 20k × 20k points: 20 000 points sampled from each
 //!   of two real KITTI scans (frames 0 and 10 of sequence 00, in their own frames, so they only
-//!   partly overlap — the shape of the peer's input in `peer-baselines.md`, whose scipy
-//!   cKDTree Chamfer took 63 ms for the forward alone in an earlier run; `peer_chamfer.py`
+//!   partly overlap — the shape of the micro-benchmark peer's input (docs/REFERENCES.md, 'Peer
+//!   benchmarks'), whose scipy cKDTree Chamfer took 63 ms for the forward alone in an earlier
+//!   run on this machine class; `peer_chamfer.py`
 //!   beside this file times the same peer on these two scans for a same-session ratio);
 //!   synthetic points when the data is absent;
 //! * the default asymmetric decoder (2⁹, 2⁸), φ = 4, forward + fusion + Chamfer + offset L2

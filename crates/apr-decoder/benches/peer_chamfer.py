@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """The peer of `decoder.rs`'s Chamfer bench: scipy cKDTree Chamfer on 20k + 20k points sampled from
-KITTI 00 frames 0 and 10 (each in its own frame), build + query in both directions, as
-`../shared/peers/bench_micro.py` times it. Run it just before and after `cargo bench -p apr-decoder`
-so the ratio comes from one session:
+KITTI 00 frames 0 and 10 (each in its own frame), build + query in both directions, as the
+peers' micro-benchmark script (bench_micro.py, docs/REFERENCES.md 'Peer benchmarks') times it.
+Run it just before and after `cargo bench -p apr-decoder` so the ratio comes from one session:
 
     python3 -m venv /tmp/peervenv && /tmp/peervenv/bin/pip install numpy scipy
     /tmp/peervenv/bin/python crates/apr-decoder/benches/peer_chamfer.py

@@ -1,4 +1,5 @@
-//! The Chamfer distance of APR (paper Eq. 1; method-spec §5.7, chamferdist 1.0.x semantics):
+//! The Chamfer distance of APR (paper Eq. (1); chamferdist 1.0.x semantics, as FCGF_APR's
+//! `chamfer_distance` in `lib/complement_trainer.py` calls it):
 //!
 //! `CD(A, B) = 1/|A| Σ_{a∈A} min_{b∈B} ‖a − b‖² + 1/|B| Σ_{b∈B} min_{a∈A} ‖a − b‖²`
 //!

@@ -1,5 +1,5 @@
-//! Decoder configuration (method-spec §5.6; APR paper §3 "Symmetrical/Asymmetrical Design",
-//! Table 2). `Default` everywhere is the paper's FCGF+APR setting; every deviation from the
+//! Decoder configuration (APR paper §4.2 "Symmetrical/Asymmetrical Design", Table 2; FCGF_APR
+//! `model/mlp.py`). `Default` everywhere is the paper's FCGF+APR setting; every deviation from the
 //! reference code is a named field whose doc says which value reproduces FCGF_APR.
 
 use serde::{Deserialize, Serialize};
@@ -34,7 +34,7 @@ pub enum OffsetMode {
     Signed,
 }
 
-/// The point of a voxel its `φ` offsets are added to (APR paper §3 "Fusion").
+/// The point of a voxel its `φ` offsets are added to (APR paper §4.2 "Fusion").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Anchor {
@@ -61,9 +61,10 @@ pub struct AsymmetricConfig {
 }
 
 impl Default for AsymmetricConfig {
-    /// `GenerativeMLP_98` of FCGF_APR: hidden (2⁹, 2⁸) (paper Table 2 and §4 "Decoder Size"),
-    /// non-negative offsets (its final ReLU), `bn_momentum = 0.05` (FCGF_APR `config.py`, as
-    /// passed by `train_apr_kitti.sh`) and PyTorch's `eps = 1e-5` (method-spec §5.6).
+    /// `GenerativeMLP_98` of FCGF_APR: hidden (2⁹, 2⁸) (paper Table 2 and §5.1 "Effect of
+    /// Decoder Size"), non-negative offsets (its final ReLU), `bn_momentum = 0.05` (FCGF_APR
+    /// `config.py`, as passed by `train_apr_kitti.sh`) and PyTorch's default `eps = 1e-5`, which
+    /// `model/mlp.py` keeps.
     fn default() -> Self {
         AsymmetricConfig {
             hidden_channels: vec![512, 256],
@@ -102,7 +103,7 @@ pub struct SymmetricConfig {
 impl Default for SymmetricConfig {
     /// `ResUNetFatBN`, the `--generator_model` of `FCGF_APR/scripts/train_apr_kitti.sh`
     /// (channels 32-64-128-256, transposed 128-128-128-256, first kernel 5, BN momentum 0.05;
-    /// method-spec §3.1, §5.6), signed and unnormalised (see [`Self::normalize_output`]).
+    /// FCGF_APR `model/resunet.py`), signed and unnormalised (see [`Self::normalize_output`]).
     fn default() -> Self {
         SymmetricConfig {
             channels: [32, 64, 128, 256],
@@ -151,9 +152,9 @@ pub struct DecoderConfig {
 }
 
 impl Default for DecoderConfig {
-    /// FCGF+APR(a) as in the paper: asymmetric (2⁹, 2⁸) MLP, `φ = 4` (paper §4 "Effect of Point
-    /// Generation Ratio", `--point_generation_ratio 4` in every shipped script), offsets from
-    /// the voxel corner (FCGF_APR, method-spec §5.6).
+    /// FCGF+APR(a) as in the paper: asymmetric (2⁹, 2⁸) MLP, `φ = 4` (paper §5.1 "Effect of
+    /// Point Generation Ratio", `--point_generation_ratio 4` in every shipped script), offsets
+    /// from the voxel corner (FCGF_APR `lib/complement_trainer.py`).
     fn default() -> Self {
         DecoderConfig {
             architecture: Architecture::Asymmetric,

@@ -1,4 +1,4 @@
-//! FCGF's hardest-contrastive loss (Choy et al. 2019; method-spec §3.5,
+//! FCGF's hardest-contrastive loss (Choy et al. 2019; FCGF
 //! `lib/trainer.py::HardestContrastiveLossTrainer`), the metric-learning term `L_ML` of
 //! FCGF+APR.
 //!
@@ -57,10 +57,10 @@ pub struct ContrastiveConfig {
 
 impl Default for ContrastiveConfig {
     /// FCGF's `HardestContrastiveLossTrainer` as configured by `config.py` and the APR KITTI
-    /// scripts (method-spec §3.5, §5.11): 1024 positives and 256 hardest-negative candidates
-    /// per batch element, `pos_thresh = 0.1`, `neg_thresh = 1.4`, `neg_weight = 1`, `ε = 1e-7`
-    /// of its `pdist`, and `positive_pair_search_voxel_size_multiplier = 1.5` (0.45 m at the
-    /// 0.3 m voxel).
+    /// scripts (FCGF `lib/trainer.py`, FCGF_APR `config.py`): 1024 positives and 256
+    /// hardest-negative candidates per batch element, `pos_thresh = 0.1`, `neg_thresh = 1.4`,
+    /// `neg_weight = 1`, `ε = 1e-7` of its `pdist`, and
+    /// `positive_pair_search_voxel_size_multiplier = 1.5` (0.45 m at the 0.3 m voxel).
     fn default() -> Self {
         ContrastiveConfig {
             num_pos_per_batch: 1024,

@@ -1,5 +1,5 @@
-//! The APR decoder and the fusion of its offsets into reconstructed point clouds (APR paper §3
-//! "Fusion"; method-spec §5.6).
+//! The APR decoder and the fusion of its offsets into reconstructed point clouds (APR paper §4.2
+//! "Fusion"; FCGF_APR `lib/complement_trainer.py`).
 //!
 //! A [`Decoder`] maps the encoder's per-voxel features to `3φ` numbers per voxel, read as `φ`
 //! offsets `b_i^j` in voxel units. [`Decoder::reconstruct`] scales them by the voxel size
@@ -296,7 +296,7 @@ pub fn voxel_anchors(
     Ok(Tensor::from_vec(values, (voxels.len(), 3), device)?.to_dtype(dtype)?)
 }
 
-/// Fusion (APR paper §3): adds the `φ` offsets of each anchor to it, giving `φ·N` points with
+/// Fusion (APR paper §4.2): adds the `φ` offsets of each anchor to it, giving `φ·N` points with
 /// the `φ` points of anchor `i` at rows `i·φ .. (i + 1)·φ`. Any anchors work, e.g. the voxels'
 /// raw representative points as in the paper's text and Predator_APR.
 ///

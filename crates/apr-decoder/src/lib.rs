@@ -1,9 +1,9 @@
 //! APR's decoders and losses: the "NPR" half of the autoencoder of Liu et al., *APR: Online
 //! Distant Point Cloud Registration through Aggregated Point Cloud Reconstruction* (IJCAI 2023),
-//! and the losses that train the FCGF encoder (method-spec §3.5, §5.6–§5.9).
+//! and the losses that train the FCGF encoder (upstream files in docs/REFERENCES.md).
 //!
 //! * [`Decoder`] (`Decoder::new(&DecoderConfig, in_channels, vb)`): the encoder's per-voxel
-//!   features → `3φ` offsets per voxel (paper §3, `O = D(F)`), either
+//!   features → `3φ` offsets per voxel (paper §4.2, `O = D(F)`), either
 //!   - **asymmetric** ([`MlpDecoder`], APR(a)): FCGF_APR's `GenerativeMLP_98`,
 //!     `Linear → ReLU → BatchNorm1d` per hidden layer (default (2⁹, 2⁸), the paper's Table 2
 //!     sweeps [`PAPER_HIDDEN_SIZES`]), then `Linear(→ 3φ) → ReLU`, run per cloud; or
@@ -12,10 +12,10 @@
 //! * Fusion ([`Decoder::reconstruct`], [`fuse`]): offsets × voxel size \[m\] added to the voxel
 //!   anchor (FCGF_APR: the voxel's integer corner `v·c`) give the `φ·N` reconstructed points.
 //! * Losses: [`chamfer_distance`] / [`chamfer_distance_to`] (paper Eq. 1), [`offset_l2`]
-//!   (Eq. 2), [`hardest_contrastive`] (FCGF's `L_ML`, method-spec §3.5), combined by
-//!   [`LossConfig::total`] into `L = L_ML + λ1·L_CD + λ2·L_L2` (paper §3, method-spec §5.9).
+//!   (Eq. 2), [`hardest_contrastive`] (FCGF's `L_ML`), combined by
+//!   [`LossConfig::total`] into `L = L_ML + λ1·L_CD + λ2·L_L2` (paper §4.3).
 //! * [`positive_pairs`]: the ground-truth correspondences at 1.5 voxels (0.45 m) that the
-//!   contrastive loss needs (method-spec §3.3), on plain slices.
+//!   contrastive loss needs (FCGF's `get_matching_indices`), on plain slices.
 //!
 //! # Reference behaviour and options
 //! Defaults reproduce FCGF_APR (`scripts/train_apr_kitti.sh`) except where its behaviour is a

@@ -1,5 +1,5 @@
-//! The offset regulariser and APR's total loss (APR paper Eq. 2 and §3 "Loss Formulation";
-//! method-spec §5.8–§5.9):
+//! The offset regulariser and APR's total loss (APR paper Eq. (2) and §4.3 "Loss Formulation";
+//! FCGF_APR `lib/complement_trainer.py`):
 //!
 //! `L = L_ML + λ1 · Σ_clouds CD(P̂, APC) + λ2 · Σ_clouds mean_{ij} ‖Δ_ij‖²`
 //!
@@ -29,7 +29,7 @@ pub struct LossConfig {
 impl Default for LossConfig {
     /// `FCGF_APR/scripts/train_apr_kitti.sh`: `--loss_ratio 2e-3`,
     /// `--regularization_strength 0.01`, so `λ1 = 2e-3` and `λ2 = 2e-5` on the raw squared
-    /// offsets in metres (method-spec §1, §5.9); FCGF's contrastive defaults.
+    /// offsets in metres; FCGF's contrastive defaults.
     fn default() -> Self {
         LossConfig {
             contrastive: ContrastiveConfig::default(),

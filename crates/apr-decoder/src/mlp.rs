@@ -1,5 +1,5 @@
-//! The asymmetric decoder: a per-point MLP over a feature matrix (method-spec §5.6, APR paper
-//! §3 "Asymmetrical Design", `O_i = D_asym(f_i)`).
+//! The asymmetric decoder: a per-point MLP over a feature matrix (FCGF_APR `model/mlp.py`; APR
+//! paper §4.2 "Asymmetrical Design", `O_i = D_asym(f_i)`).
 
 use apr_sparse::dense::{Activation, linear};
 use apr_sparse::{BatchNorm, BatchNormConfig};
@@ -132,7 +132,7 @@ impl MlpDecoder {
 
     /// Trainable parameters (weights, biases, batch-norm `γ` and `β`; running statistics
     /// excluded) of this architecture. FCGF_APR's `GenerativeMLP_98` at 128 → 12: 201 996
-    /// (method-spec §5.6).
+    /// (counted from its layer list; docs/REFERENCES.md, the asymmetric decoder row).
     pub fn num_parameters(
         config: &AsymmetricConfig,
         in_channels: usize,

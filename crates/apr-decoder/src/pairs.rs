@@ -1,4 +1,5 @@
-//! Positive pairs for the metric-learning loss (method-spec §3.3 `get_matching_indices`):
+//! Positive pairs for the metric-learning loss (FCGF's `get_matching_indices` in
+//! `util/pointcloud.py`):
 //! every source voxel, moved by the ground-truth `target_from_source`, is paired with **all**
 //! target voxels within the radius (FCGF: 1.5 × voxel = 0.45 m, Open3D radius search, no
 //! cap). Plain slices in, index pairs out, so the data pipeline can call it without tensors.

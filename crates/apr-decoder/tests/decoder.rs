@@ -49,7 +49,7 @@ fn rows3(t: &Tensor) -> Vec<Vec<f64>> {
 
 #[test]
 fn parameter_counts() {
-    // FCGF_APR GenerativeMLP_98 at 128 → 12 (method-spec §5.6).
+    // FCGF_APR GenerativeMLP_98 at 128 → 12 (docs/REFERENCES.md, the asymmetric decoder row).
     let (d, vm) = build(&DecoderConfig::default(), 128, DType::F32, 0);
     assert_eq!(d.num_parameters(), 201_996);
     assert_eq!(num_trainable_parameters(&vm), 201_996);
@@ -59,7 +59,7 @@ fn parameter_counts() {
         let (d, vm) = build(&c, 32, DType::F32, 0);
         assert_eq!(d.num_parameters(), num_trainable_parameters(&vm), "{h:?}");
     }
-    // ResUNetFatBN from 128 to 12 channels: ≈ 15.47 M (method-spec §5.6).
+    // ResUNetFatBN from 128 to 12 channels: ≈ 15.47 M (docs/REFERENCES.md, symmetric decoder).
     let sym = DecoderConfig::symmetric();
     let n = sym.symmetric.fcgf_config(128, 12).num_parameters();
     assert!((15_400_000..15_550_000).contains(&n), "{n}");

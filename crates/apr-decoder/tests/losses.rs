@@ -47,7 +47,8 @@ fn chamfer_gradients_match_finite_differences() {
     assert!(err < 1e-6, "Chamfer-to-target gradient error {err}");
 }
 
-/// A straightforward re-statement of method-spec §3.5 on given selections, in `f64`.
+/// A straightforward re-statement of FCGF's hardest-contrastive loss (`lib/trainer.py`; the steps
+/// of `contrastive.rs`'s module docs) on given selections, in `f64`.
 fn brute_contrastive(
     f0: &[Vec<f64>],
     f1: &[Vec<f64>],

@@ -4,10 +4,11 @@ Run `cargo run --release -p apr-register --example estimator_peers -- DIR` first
 every pair of DIR (the peers' layout of `apr eval --export-pairs DIR`), the mutual FPFH matches
 as DIR/NAME/corr.bin (little-endian float32 rows `sx sy sz tx ty tz`) and apr's results as
 DIR/apr_estimators.json. This script runs TEASER++ (teaserpp_python, built from source, see
-docs/PERFORMANCE.md) on each corr.bin with the settings of ../shared/peers/bench_o3d_reg.py
-(noise_bound 0.6 m, cbar2 1, no scale, GNC-TLS rotation with factor 1.4, 100 iterations, cost
-threshold 1e-12, the default exact max clique), no ICP, and prints the recall per distance bin
-(normal criterion: 1.5 deg, 0.6 m) and the median time per pair of each estimator.
+docs/PERFORMANCE.md) on each corr.bin with the TEASER++ settings of the Open3D peer benchmark
+(bench_o3d_reg.py, see docs/REFERENCES.md 'Peer benchmarks'): noise_bound 0.6 m, cbar2 1, no
+scale, GNC-TLS rotation with factor 1.4, 100 iterations, cost threshold 1e-12, the default exact
+max clique; no ICP. It prints the recall per distance bin (normal criterion: 1.5 deg, 0.6 m)
+and the median time per pair of each estimator.
 
     python3 crates/apr-register/benches/peer_teaser.py DIR [--threads 2]
 """

@@ -1,7 +1,8 @@
 //! Runs the FPFH + RANSAC + ICP pipeline of `apr-register` on the peers' synthetic pairs (and
-//! optionally the KITTI pair 10 → 0) with the parameters of `../shared/peers/bench_o3d_reg.py`,
-//! `--repeats` seeds per pair, and prints stage medians and the recall table in the same form
-//! as the Open3D script, so the two can be compared row by row. Writes the raw runs as JSON.
+//! optionally the KITTI pair 10 → 0) with the parameters of the Open3D peer benchmark
+//! (`bench_o3d_reg.py`, docs/REFERENCES.md 'Peer benchmarks'), `--repeats` seeds per pair, and
+//! prints stage medians and the recall table in the same form as the Open3D script, so the two
+//! can be compared row by row. Writes the raw runs as JSON.
 //!
 //! ```text
 //! cargo run --release -p apr-register --example bench_pairs -- \

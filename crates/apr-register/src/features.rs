@@ -71,7 +71,7 @@ impl NormalOrientation {
 #[serde(deny_unknown_fields, default)]
 pub struct NormalConfig {
     /// Search radius \[m\]. Default 0.6 = 2 × voxel (0.3 m), the Open3D FPFH-baseline recipe as
-    /// `../shared/peers/bench_o3d_reg.py` runs it.
+    /// the Open3D peer benchmark runs it (docs/REFERENCES.md, the FPFH baseline row).
     pub radius: f32,
     /// At most this many nearest neighbours within `radius` \[count\]. Default 30 (same source).
     pub max_nn: usize,
@@ -96,7 +96,7 @@ impl Default for NormalConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct FpfhConfig {
     /// Search radius \[m\]. Default 1.5 = 5 × voxel (0.3 m), the Open3D FPFH-baseline recipe
-    /// (`../shared/peers/bench_o3d_reg.py`, Open3D's global-registration tutorial).
+    /// (Open3D's global-registration tutorial; docs/REFERENCES.md, the FPFH baseline row).
     pub radius: f32,
     /// At most this many nearest neighbours within `radius` \[count\]. Default 100 (same source).
     pub max_nn: usize,

@@ -98,8 +98,8 @@ impl RobustKernel {
     }
 }
 
-/// ICP parameters. Defaults: the refinement of `../shared/peers/bench_o3d_reg.py`
-/// (point-to-plane, 0.6 m, `ICPConvergenceCriteria(1e-6, 1e-6, 50)`; Open3D's own default cap
+/// ICP parameters. Defaults: the ICP refinement of the FPFH baseline (docs/REFERENCES.md;
+/// point-to-plane, 0.6 m, `ICPConvergenceCriteria(1e-6, 1e-6, 50)`; Open3D's own default cap
 /// is 30).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -23,13 +23,13 @@
 //! | rigid fit | [`fit_rigid`], [`fit_similarity`] | weighted Kabsch / Umeyama, reflection guard |
 //! | normals | [`compute_normals`], [`estimate_normals`] | PCA over a hybrid radius / max-nn search |
 //! | FPFH | [`compute_fpfh`] | Rusu et al. 2009, Open3D's `compute_fpfh_feature` |
-//! | matching | [`match_features`], [`nearest_features`], [`sample_uniform`], [`sample_weighted`] | method-spec §5.13 |
-//! | RANSAC | [`ransac_from_features`], [`ransac_from_correspondences`] | Open3D ≥ 0.12 and ≤ 0.11 semantics, method-spec §3.8 |
+//! | matching | [`match_features`], [`nearest_features`], [`sample_uniform`], [`sample_weighted`] | FCGF_APR `test_fcgf.py`, Predator `lib/tester.py` |
+//! | RANSAC | [`ransac_from_features`], [`ransac_from_correspondences`] | Open3D ≥ 0.12 and ≤ 0.11 semantics (docs/REFERENCES.md) |
 //! | correspondence graph | [`graph_from_correspondences`] | TEASER++ invariants, SC²-PCR (CVPR 2022), spectral matching |
 //! | descriptors → pose | [`register_features`], [`Estimator`] | the one path of FPFH, `apr register` and `apr eval` |
 //! | ICP | [`icp`], [`evaluate_registration`] | Open3D `registration_icp`, point-to-point / plane |
-//! | metrics | [`pose_error`], [`recall`], [`SuccessCriterion`] | paper §4, method-spec §5.13 |
-//! | all of it | [`register_fpfh`] | `../shared/peers/bench_o3d_reg.py` |
+//! | metrics | [`pose_error`], [`recall`], [`SuccessCriterion`] | paper §5; FCGF_APR `test_apr.py` |
+//! | all of it | [`register_fpfh`] | Open3D's FPFH tutorial recipe at 0.3 m voxels (docs/REFERENCES.md) |
 //!
 //! Every algorithm returns one [`Registration`] whose fields mean the same thing for RANSAC
 //! and ICP. Invalid input is an [`Error`]; a poor result is data (`converged: false`, a low

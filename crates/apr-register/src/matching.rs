@@ -6,7 +6,8 @@
 //! * [`match_features`]: source → target nearest neighbours, optionally **mutual** (kept only
 //!   where the target's nearest source is the same point, Open3D's `mutual_filter`).
 //! * [`sample_uniform`], [`sample_weighted`]: the 5000 random points of FCGF_APR
-//!   `test_fcgf.py` and the overlap·saliency sampling of Predator (method-spec §5.13).
+//!   `test_fcgf.py` and the overlap·saliency sampling of Predator's `lib/tester.py`
+//!   (docs/REFERENCES.md: the FCGF baselines' test, Predator's KITTI test).
 //!
 //! **Algorithm: blocked brute force, chosen by measurement** (docs/PERFORMANCE.md,
 //! `benches/register.rs`): a k-d tree in 33 dimensions visits a large part of the tree per

@@ -1,8 +1,10 @@
-//! Registration metrics of the APR evaluation (paper §4, method-spec §3.8, §5.13).
+//! Registration metrics of the APR evaluation (paper §5; docs/REFERENCES.md, the
+//! registration-metrics row).
 //!
 //! * RRE = `arccos((tr(R_gtᵀ R) − 1) / 2)` in degrees, the cosine clamped to [−1, 1] after the
-//!   estimate is projected onto SO(3) (a slightly non-orthonormal R otherwise reads 0°, see
-//!   peer-baselines.md); RTE = `‖t − t_gt‖` in metres.
+//!   estimate is projected onto SO(3): an R that is orthonormal only to about 1e-5 (as probreg's
+//!   FilterReg returns) pushes `(tr − 1) / 2` above 1, which the clamp would read as exactly 0°;
+//!   RTE = `‖t − t_gt‖` in metres.
 //! * Success under a [`SuccessCriterion`]: `RRE < max_rre_deg` **and** `RTE < max_rte_m`
 //!   (strict inequalities, as the reference). Named criteria of the paper: loose (5°, 2 m),
 //!   normal (1.5°, 0.6 m), strict (0.5°, 0.3 m); any other via [`SuccessCriterion::custom`].
@@ -86,12 +88,12 @@ impl SuccessCriterion {
         max_rre_deg: 5.0,
         max_rte_m: 2.0,
     };
-    /// Normal (1.5°, 0.6 m): paper §4.
+    /// Normal (1.5°, 0.6 m): paper §5.
     pub const NORMAL: SuccessCriterion = SuccessCriterion {
         max_rre_deg: 1.5,
         max_rte_m: 0.6,
     };
-    /// Strict (0.5°, 0.3 m): paper §4.
+    /// Strict (0.5°, 0.3 m): paper §5.
     pub const STRICT: SuccessCriterion = SuccessCriterion {
         max_rre_deg: 0.5,
         max_rte_m: 0.3,

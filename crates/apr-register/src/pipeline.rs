@@ -27,9 +27,9 @@ pub enum Downsample {
     FirstPoint,
 }
 
-/// Parameters of [`register_fpfh`]. Defaults: the FPFH baseline of
-/// `../shared/peers/bench_o3d_reg.py` (0.3 m centroid voxels, normals 0.6 m / 30, FPFH
-/// 1.5 m / 100, RANSAC [`RansacConfig::fpfh_baseline`], point-to-plane ICP 0.6 m).
+/// Parameters of [`register_fpfh`]. Defaults: the FPFH baseline, Open3D's tutorial recipe at
+/// 0.3 m voxels (docs/REFERENCES.md, the FPFH baseline row): 0.3 m centroid voxels, normals
+/// 0.6 m / 30, FPFH 1.5 m / 100, RANSAC [`RansacConfig::fpfh_baseline`], point-to-plane ICP 0.6 m.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FpfhRegistrationConfig {

@@ -1,4 +1,5 @@
-//! RANSAC on putative correspondences, with Open3D's semantics (method-spec §3.8, §5.13).
+//! RANSAC on putative correspondences, with Open3D's semantics (docs/REFERENCES.md, 'Protocol by
+//! protocol': the RANSAC and evaluation rows).
 //!
 //! **[`RansacCriteria::Confidence`] (Open3D ≥ 0.12, what APR's `test_apr.py` / `test_fcgf.py`
 //! run).** Each iteration draws `ransac_n` correspondences uniformly *with replacement*, fits a
@@ -57,27 +58,27 @@ pub enum RansacCriteria {
     },
 }
 
-/// RANSAC parameters. `Default` is the APR evaluation (FCGF_APR `test_apr.py`, method-spec
-/// §5.13); [`RansacConfig::fpfh_baseline`] and [`RansacConfig::predator`] are the other
-/// recipes of the project.
+/// RANSAC parameters. `Default` is the APR evaluation (FCGF_APR `scripts/test_apr.py`;
+/// docs/REFERENCES.md, the evaluation row); [`RansacConfig::fpfh_baseline`] and
+/// [`RansacConfig::predator`] are the other recipes of the project.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RansacConfig {
     /// Inlier threshold \[m\]: a correspondence is an inlier when `‖T s − t‖` is below it.
-    /// Default 0.3 (1 × voxel, §5.13).
+    /// Default 0.3 (1 × voxel, `test_apr.py`).
     pub max_correspondence_distance: f64,
-    /// Correspondences per hypothesis \[count\], at least 3. Default 4 (§5.13).
+    /// Correspondences per hypothesis \[count\], at least 3. Default 4 (`test_apr.py`).
     pub ransac_n: usize,
-    /// EdgeLength checker similarity [0–1]; `None` disables it. Default 0.9 (§5.13).
+    /// EdgeLength checker similarity [0–1]; `None` disables it. Default 0.9 (`test_apr.py`).
     pub edge_length_similarity: Option<f64>,
-    /// Distance checker threshold \[m\]; `None` disables it. Default 0.3 (§5.13).
+    /// Distance checker threshold \[m\]; `None` disables it. Default 0.3 (`test_apr.py`).
     pub distance_threshold: Option<f64>,
-    /// Iteration cap \[count\]. Default 4 000 000 (§5.13).
+    /// Iteration cap \[count\]. Default 4 000 000 (`test_apr.py`).
     pub max_iterations: usize,
     /// Stopping rule. Default confidence 1.0 (APR's 10 000, clamped by Open3D ≥ 0.12).
     pub criteria: RansacCriteria,
     /// Keep only mutual nearest neighbours in [`ransac_from_features`] (falling back to all
-    /// matches when fewer than `3 · ransac_n` remain, as Open3D). Default false (§5.13).
+    /// matches when fewer than `3 · ransac_n` remain, as Open3D). Default false (`test_apr.py`).
     pub mutual_filter: bool,
     /// Refit the best hypothesis on its inliers (kept when it has at least as many inliers).
     /// Default false: neither Open3D version does it.
@@ -109,9 +110,9 @@ impl Default for RansacConfig {
 }
 
 impl RansacConfig {
-    /// The FPFH + RANSAC baseline of `../shared/peers/bench_o3d_reg.py` (Open3D tutorial recipe
-    /// at 0.3 m voxels): 0.6 m threshold, `ransac_n` 3, EdgeLength 0.9, Distance 0.6 m, mutual
-    /// filter, 50 000 iterations, confidence 0.999.
+    /// The FPFH + RANSAC baseline (Open3D's tutorial recipe at 0.3 m voxels, as the Open3D peer
+    /// benchmark runs it; docs/REFERENCES.md): 0.6 m threshold, `ransac_n` 3, EdgeLength 0.9,
+    /// Distance 0.6 m, mutual filter, 50 000 iterations, confidence 0.999.
     pub fn fpfh_baseline() -> Self {
         RansacConfig {
             max_correspondence_distance: 0.6,
@@ -127,8 +128,8 @@ impl RansacConfig {
         }
     }
 
-    /// Predator's KITTI evaluation on Open3D 0.10 (method-spec §1, §4.10): 0.3 m, `ransac_n` 4,
-    /// EdgeLength 0.9, Distance 0.3 m, `(50 000, 1 000)` read as max-validation.
+    /// Predator's KITTI evaluation on Open3D 0.10 (`lib/tester.py`, `KITTITester`): 0.3 m,
+    /// `ransac_n` 4, EdgeLength 0.9, Distance 0.3 m, `(50 000, 1 000)` read as max-validation.
     pub fn predator() -> Self {
         RansacConfig {
             max_iterations: 50_000,

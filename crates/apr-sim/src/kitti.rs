@@ -4,7 +4,8 @@
 //!
 //! Poses in `poses.txt` are camera-0 poses relative to the first frame, 12 numbers per line
 //! (a row-major 3 × 4 matrix). `calib.txt`'s `Tr` maps LiDAR (velodyne) to camera-0
-//! coordinates, and the LiDAR pose of frame `i` is `Tr⁻¹ · P(i) · Tr` (method-spec §5.2).
+//! coordinates, and the LiDAR pose of frame `i` is `Tr⁻¹ · P(i) · Tr` (FCGF_APR's
+//! `get_slam_odometry`; docs/REFERENCES.md, APR's poses).
 
 use std::fmt::Write as _;
 use std::path::Path;

@@ -2,9 +2,10 @@
 //!
 //! A seeded procedural town ([`World`]), an ego car driving through it ([`Simulation`]) and a
 //! spinning LiDAR ([`Sensor`]) that casts rays against it. The data has what APR is about
-//! (paper §3, the aggregated point cloud of Eq. 1 is built from neighbouring frames): point
-//! density that falls with range, self-occlusion (objects shadow what lies behind them), and
-//! views of one object from different sides as the car passes it. Ground-truth poses are exact.
+//! (paper §4.1: the aggregated point cloud, the target of Eq. (1), is built from neighbouring
+//! frames): point density that falls with range, self-occlusion (objects shadow what lies
+//! behind them), and views of one object from different sides as the car passes it.
+//! Ground-truth poses are exact.
 //!
 //! * [`SimConfig`] (serde, presets [`SimConfig::hdl64e`] = KITTI, [`SimConfig::hdl32e`] =
 //!   nuScenes) → [`Simulation::new`]`(config, seed, num_frames)` → [`Simulation::scan`]`(i)`
@@ -56,7 +57,8 @@
 //! rear), top laser first. No point has NaN coordinates; the ego car's own points are removed.
 //!
 //! # nuScenes-style layout ([`output::write_nuscenes_log`], `apr synth --sensor hdl32`)
-//! The layout APR's `export_kitti_minimal.py` converts nuScenes into (method-spec §5.2):
+//! The layout APR's `resources/export_kitti_minimal.py` converts nuScenes into
+//! (docs/REFERENCES.md, the nuScenes row):
 //! ```text
 //! DIR/SPLIT/sequences/LOG/velodyne/%06d.bin  f32 LE x, y, z, intensity (0–255), KITTI LiDAR
 //!                                            axes (x forward, y left, z up), keyframes at 2 Hz

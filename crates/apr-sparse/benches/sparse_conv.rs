@@ -1,6 +1,6 @@
 //! Criterion benches of the sparse convolution: a submanifold 3³ convolution 64→64 on the
-//! 20 000 voxels nearest the sensor of a real KITTI frame at 0.25 m (the voxel set
-//! `../shared/peers/bench_sparse_conv.py` uses for MinkowskiEngine and spconv), fused and
+//! 20 000 voxels nearest the sensor of a real KITTI frame at 0.25 m (the voxel set of the
+//! MinkowskiEngine / spconv peer, docs/REFERENCES.md 'Peer benchmarks'), fused and
 //! composed, forward and backward, at the default thread count and at one thread; the kernel
 //! map build; and dense GEMMs of the same size for the machine's GEMM throughput.
 //!

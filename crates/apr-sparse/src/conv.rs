@@ -1,12 +1,12 @@
 //! Sparse 3-D convolution: the fused candle custom op, the composed oracle, and the layer.
 //!
-//! [`sparse_conv`] computes `y_u = Σ_k x_{in(u,k)} · W_k` (method-spec §3.1, MinkowskiEngine 0.5
-//! semantics, see [`crate::kernel_map`]) as a [`CustomOp2`] of `(features, weight)`: its CPU
-//! forward and both backward products are the fused kernels of [`crate::kernels`]. The op only
-//! has a CPU implementation; `cuda_fwd` is candle's default (an error naming the op), which is
-//! where a CUDA kernel would plug in. [`sparse_conv_composed`] builds the same result from
-//! candle's `index_select`/`matmul`/`index_add`, whose autograd candle provides: it is the
-//! oracle the tests compare against.
+//! [`sparse_conv`] computes `y_u = Σ_k x_{in(u,k)} · W_k` (MinkowskiEngine 0.5 semantics, as
+//! FCGF's `model/resunet.py` uses them; see [`crate::kernel_map`]) as a [`CustomOp2`] of
+//! `(features, weight)`: its CPU forward and both backward products are the fused kernels of
+//! [`crate::kernels`]. The op only has a CPU implementation; `cuda_fwd` is candle's default (an
+//! error naming the op), which is where a CUDA kernel would plug in. [`sparse_conv_composed`]
+//! builds the same result from candle's `index_select`/`matmul`/`index_add`, whose autograd
+//! candle provides: it is the oracle the tests compare against.
 
 use std::sync::Arc;
 

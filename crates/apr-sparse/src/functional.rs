@@ -46,8 +46,8 @@ pub fn add_relu(a: &SparseTensor, b: &SparseTensor) -> Result<SparseTensor> {
 }
 
 /// Per-row L2 normalisation `x / √(Σ_c x_c² + ε)` of a feature matrix. FCGF divides by the
-/// plain norm (method-spec §3.1, step 11); the `ε` keeps the gradient finite for a zero row
-/// (the gradient of `√s` is infinite at `s = 0`).
+/// plain norm (`normalize_feature` in its `model/resunet.py`); the `ε` keeps the gradient finite
+/// for a zero row (the gradient of `√s` is infinite at `s = 0`).
 ///
 /// # Shapes
 /// * `x`: `[N, C]`; result `[N, C]`

@@ -1,5 +1,6 @@
 //! Reproducible initialisation: a `VarBuilder` backend that creates missing variables in a
-//! `VarMap` from `rand_chacha` instead of candle's unseedable CPU generator (rust-stack §1).
+//! `VarMap` from `rand_chacha` instead of candle's unseedable CPU generator (on the CPU,
+//! `Device::set_seed` returns an error and `randn` draws from `rand::rng()`).
 //!
 //! Each variable draws from its own ChaCha8 stream seeded by `seed` and the FNV-1a hash of its
 //! full name, so the values depend on (seed, name, shape, init) only — not on the order in which

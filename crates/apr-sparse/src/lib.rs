@@ -1,5 +1,6 @@
 //! Sparse 3-D tensors and trainable sparse convolution on candle: the project's
-//! MinkowskiEngine (method-spec §3.1–§3.2; rust-stack §1–§2).
+//! MinkowskiEngine, with the semantics FCGF relies on (docs/REFERENCES.md, 'Protocol by
+//! protocol').
 //!
 //! * [`SparseTensor`]: features `[N, C]` (a candle `Tensor`) on batched integer voxel
 //!   coordinates `[batch, x, y, z]` at a tensor stride, sharing a [`CoordinateManager`] with

@@ -1,5 +1,5 @@
 //! Batch normalisation over sparse features (`MinkowskiBatchNorm` = PyTorch `BatchNorm1d` on the
-//! `[N, C]` feature matrix; method-spec §3.1).
+//! `[N, C]` feature matrix; FCGF `model/common.py`).
 //!
 //! Training mode normalises with the batch mean and the biased batch variance and updates the
 //! running statistics with PyTorch's momentum convention,
@@ -39,7 +39,7 @@ pub struct BatchNormConfig {
 }
 
 impl Default for BatchNormConfig {
-    /// FCGF's `bn_momentum = 0.05` (method-spec §3.1) and PyTorch's `eps = 1e-5`.
+    /// FCGF's `bn_momentum = 0.05` (its `config.py`) and PyTorch's `eps = 1e-5`.
     fn default() -> Self {
         BatchNormConfig {
             momentum: 0.05,

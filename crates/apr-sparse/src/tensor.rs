@@ -51,7 +51,7 @@ impl SparseTensor {
         Self::new(coords, features)
     }
 
-    /// The constant-one features FCGF feeds its network (method-spec §3.2), `[N, 1]` `f32`.
+    /// The constant-one features FCGF feeds its network (`lib/data_loaders.py`), `[N, 1]` `f32`.
     pub fn ones(coords: &[[i32; 3]], device: &Device) -> Result<SparseTensor> {
         let f = Tensor::ones((coords.len(), 1), candle_core::DType::F32, device)?;
         Self::from_voxels(coords, f)

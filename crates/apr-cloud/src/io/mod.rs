@@ -14,12 +14,13 @@
 //! `.npy` functions ([`read_npy_f64`], [`write_npy_f64`], …) read and write arrays of any shape,
 //! e.g. the `K×4×4` pose stacks of converted nuScenes sequences.
 //!
-//! **Why hand-written readers, not crates.** Speed: rust-stack §6 measured a hand-written binary
-//! PLY at 0.8 ms read / 0.4 ms write for 120k points against 100 ms / 76 ms for `ply-rs-bw`, and
-//! `pcd-rs` writes in 53 ms; a KITTI frame is read hundreds of times per training epoch. Fewer
-//! dependencies. And typed errors: every failure is an [`Error`] naming the file and what is
-//! wrong (the offending key, value, point or byte offset), never a panic and never a generic
-//! parse error.
+//! **Why hand-written readers, not crates.** Speed: measured on this machine class before these
+//! readers were written (figures repeated in docs/PERFORMANCE.md, 'apr-cloud I/O'), a
+//! hand-written binary PLY took 0.8 ms to read and 0.4 ms to write 120k points against 100 ms /
+//! 76 ms for `ply-rs-bw`, and `pcd-rs` wrote in 53 ms; a KITTI frame is read hundreds of times
+//! per training epoch. Fewer dependencies. And typed errors: every failure is an [`Error`]
+//! naming the file and what is wrong (the offending key, value, point or byte offset), never a
+//! panic and never a generic parse error.
 //!
 //! **Bad input.** Every reader checks what its header promises against the bytes it has before
 //! allocating, so a header claiming 10¹⁸ points costs nothing; record sizes, empty files,
