@@ -284,7 +284,7 @@ fn eval_exports_pairs_for_the_peers_and_times_each_stage() {
     }
     // The report carries the per-stage times of both pairs.
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    let tables = apr_train::eval::parse_markdown_tables(&md);
+    let tables = apr_model::eval::parse_markdown_tables(&md);
     let timing = tables
         .iter()
         .find(|t| t.heading.starts_with("Time per pair"))
@@ -297,7 +297,7 @@ fn eval_exports_pairs_for_the_peers_and_times_each_stage() {
         let v: f64 = timing.cell("FPFH", column).unwrap().parse().unwrap();
         assert!(v >= 0.0, "{column}: {v}");
     }
-    let report = apr_train::eval::EvalReport::from_json(
+    let report = apr_model::eval::EvalReport::from_json(
         &std::fs::read_to_string(out.join("report.json")).unwrap(),
     )
     .unwrap();

@@ -15,7 +15,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use apr_train::eval::{
+use apr_model::eval::{
     EvalReport, NamedCriterion, PairStatus, parse_markdown_tables, parse_records_csv,
 };
 

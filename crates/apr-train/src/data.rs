@@ -27,6 +27,8 @@ use apr_cloud::{PointCloud, Pose};
 use apr_data::PairList;
 use rand_chacha::ChaCha8Rng;
 
+use apr_model::preprocess::{range_cut, voxelize};
+
 use crate::augment::AugmentationConfig;
 use crate::{Error, Result};
 
@@ -212,20 +214,6 @@ pub struct SampleOptions {
     pub augmentation: AugmentationConfig,
 }
 
-fn cut(points: &[[f32; 3]], max_range: Option<f32>) -> Vec<[f32; 3]> {
-    match max_range {
-        Some(r) => {
-            let r2 = r * r;
-            points
-                .iter()
-                .filter(|p| p[0] * p[0] + p[1] * p[1] + p[2] * p[2] < r2)
-                .copied()
-                .collect()
-        }
-        None => points.to_vec(),
-    }
-}
-
 fn moved(points: &mut [[f32; 3]], pose: &Pose, scale: f32) {
     apr_cloud::transform_points(points, pose);
     if scale != 1.0 {
@@ -235,15 +223,6 @@ fn moved(points: &mut [[f32; 3]], pose: &Pose, scale: f32) {
             }
         }
     }
-}
-
-/// Voxel coordinates and the representative (first) point of each voxel.
-type Voxels = (Vec<[i32; 3]>, Vec<[f32; 3]>);
-
-fn voxelize(points: &[[f32; 3]], voxel_size: f32) -> Result<Voxels> {
-    let q = apr_cloud::voxel::quantize(points, voxel_size)?;
-    let reps = q.indices.iter().map(|&i| points[i as usize]).collect();
-    Ok((q.coords, reps))
 }
 
 /// Builds a sample from clouds in memory (module docs, steps 1–6). `apcs` are the key frames'
@@ -265,12 +244,12 @@ pub fn prepare_sample(
     } else {
         AugmentMode::None
     };
-    let mut p0 = cut(source.positions(), options.max_range);
-    let mut p1 = cut(target.positions(), options.max_range);
+    let mut p0 = range_cut(source.positions(), options.max_range);
+    let mut p1 = range_cut(target.positions(), options.max_range);
     let mut a = apcs.map(|(a0, a1)| {
         (
-            cut(a0.positions(), options.max_range),
-            cut(a1.positions(), options.max_range),
+            range_cut(a0.positions(), options.max_range),
+            range_cut(a1.positions(), options.max_range),
         )
     });
     let mut m = *target_from_source;

@@ -1,11 +1,10 @@
-//! Training of FCGF and FCGF+APR: the experiment config, the loop, the optimiser, checkpoints
-//! and validation (Liu et al., *APR: Online Distant Point Cloud Registration through Aggregated
+//! Training of FCGF and FCGF+APR: the loop, the optimiser, checkpoint writing and validation (Liu et al., *APR: Online Distant Point Cloud Registration through Aggregated
 //! Point Cloud Reconstruction*, IJCAI 2023, §3 "Loss Formulation" and §4 "Training Strategy";
 //! method-spec §3.4, §3.6, §3.7, §5.9–§5.11, §7).
 //!
-//! * [`ExperimentConfig`] (TOML, every section `deny_unknown_fields`, defaults = the paper's
-//!   FCGF+APR(a) on KITTI): `data`, `model`, `decoder`, `loss`, `optimiser`, `schedule`,
-//!   `evaluation`. Presets live in the workspace's `configs/`.
+//! * [`ExperimentConfig`] (defined in `apr-model`, re-exported here with the checkpoint format,
+//!   the augmentation settings, the random streams and the error type: what a checkpoint holds
+//!   is the inference crate's, so running a model never depends on training).
 //! * [`Trainer`] (`Trainer::new(config, TrainingData, checkpoint_dir)`, `run(&mut observer)`,
 //!   `Trainer::resume`): stages (pretrain [5, 20] m, finetune [5, d2] m from the weights only),
 //!   epochs of shuffled batches of pairs, per batch the encoder on both key frames,
@@ -18,18 +17,13 @@
 //!   ([`OptimiserKind`]) over candle `Var`s; [`learning_rate`] the
 //!   `ExponentialLR(0.99)` per epoch (the reference) or a per-step cosine, either after an
 //!   optional linear warm-up ([`LrSchedule`]; the synthetic presets' CPU recipe).
-//! * [`checkpoint`]: safetensors written atomically (temporary file, `fsync`, rename), with
-//!   the config and the [`TrainingState`] in the metadata.
-//! * [`augment`]: FCGF_APR's augmentation with the unit bugs fixed by default and reproducible
-//!   by name (method-spec §5.15 quirks 1–3).
-//! * [`Encoder`]: descriptors of a scan from a checkpoint (`apr features`), or of the seeded
-//!   initial weights of a config ([`Encoder::random`]).
-//! * [`eval`]: registration evaluation of encoders (and FPFH, the built-in baseline) on pair
-//!   lists: RANSAC with the reference settings, RRE / RTE / RR under the loose, normal and
-//!   strict criteria, the paper's Table 1 and Table 3 with Wilson intervals, paired
-//!   comparisons of methods (bootstrap and exact McNemar, [`eval::stats`]), heading-turned
-//!   pairs ([`eval::turn`]) and a test-time heading search ([`eval::HeadingSearch`]), per-pair
-//!   CSV, JSON and Markdown (`apr eval`, `apr demo`; usage below).
+//! * [`checkpoint`]: training checkpoints (model, optimiser state, [`TrainingState`]) written
+//!   atomically in `apr-model`'s format.
+//! * [`data`]: training pairs and samples (the augmentation of `apr_model::augment`, the
+//!   preprocessing of `apr_model::preprocess`, which inference shares).
+//!
+//! Descriptors of a trained model (`apr_model::Encoder`) and the evaluation protocol
+//! (`apr_model::eval`) live in `apr-model`.
 //!
 //! # Determinism
 //! Every random draw comes from a ChaCha8 stream derived from the seed and the run's counters
@@ -51,50 +45,31 @@
 //! steps with a non-finite loss or gradient are skipped and counted, not fatal, until
 //! `schedule.max_nonfinite_steps`.
 //!
-//! # Evaluation
-//! ```text
-//! apr eval --run runs/fcgf-synth --pairs test_5_50.csv --dataset data/synth      # FPFH + FCGF
-//! apr eval --weights FCGF=models/fcgf-synth.safetensors \
-//!          --weights FCGF+APR(a)=models/fcgf-apr-a-synth.safetensors \
-//!          --dataset data/synth --sequences 05,06 --range 5,50 --ransac-iterations 100000
-//! apr demo            # no dataset needed: simulates, distils, evaluates, writes the plots
-//! ```
-//! [`eval::evaluate`] takes the methods, a pair list, a [`eval::PairSource`] that loads
-//! ground truths and frames, and an [`eval::EvalConfig`] (RANSAC budget, the 5000-point
-//! sampling mode, ICP, distance bins); it returns an [`eval::EvalReport`] whose records count
-//! every pair, failures included. The binary writes `results.csv`, `report.md`,
-//! `report.json` and the PNG plots.
-//!
 //! Nothing here reads config files, walks folders or prints: the binary (`apr train`,
 //! `apr eval`) opens the dataset, creates the run directory and writes metrics through an
-//! [`Observer`] / [`eval::EvalObserver`].
+//! [`Observer`].
 
-mod error;
-
-pub mod augment;
 pub mod checkpoint;
-pub mod config;
 pub mod data;
-pub mod eval;
-pub mod features;
 pub mod model;
 pub mod optim;
-pub mod rng;
 pub mod trainer;
 pub mod validate;
 
-pub use augment::{AugmentationConfig, RotationAxis};
-pub use checkpoint::{Checkpoint, EpochSums, TrainingState};
-pub use config::{
+// What a checkpoint holds and the types every part of a run shares (module paths as before,
+// so `apr_train::config::…` keeps working).
+pub use apr_model::{AugmentationConfig, RotationAxis};
+pub use apr_model::{
     DataConfig, EvaluationConfig, ExperimentConfig, LrSchedule, Method, ModelConfig,
     OptimiserConfig, OptimiserKind, PairSelectionConfig, ScheduleConfig, StageConfig, StageInit,
 };
+pub use apr_model::{Error, Result};
+pub use apr_model::{augment, config, rng};
+pub use checkpoint::{Checkpoint, EpochSums, TrainingState};
 pub use data::{
     AugmentMode, FrameSample, NamedSource, PairRef, Sample, SampleOptions, SampleSource,
     SharedSource, TrainingData, distill_pairs, pairs_from_list, prepare_sample,
 };
-pub use error::{Error, Result};
-pub use features::{Encoder, ScanFeatures};
 pub use model::{BatchLoss, Model};
 pub use optim::{Optimiser, StepPosition, learning_rate};
 pub use trainer::{

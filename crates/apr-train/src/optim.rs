@@ -93,16 +93,9 @@ pub fn learning_rate(config: &OptimiserConfig, at: StepPosition) -> f64 {
     }
 }
 
-/// Checkpoint slot of the SGD momentum buffer `b`.
-pub const SLOT_MOMENTUM: &str = "momentum";
-/// Checkpoint slot of Adam's first-moment average `m`.
-pub const SLOT_EXP_AVG: &str = "exp_avg";
-/// Checkpoint slot of Adam's second-moment average `v`.
-pub const SLOT_EXP_AVG_SQ: &str = "exp_avg_sq";
-/// Checkpoint slot of Adam's per-parameter step count `t` (an F64 scalar).
-pub const SLOT_ADAM_STEP: &str = "adam_step";
-/// Every slot a checkpoint may hold, whatever the kind.
-pub const SLOTS: [&str; 4] = [SLOT_MOMENTUM, SLOT_EXP_AVG, SLOT_EXP_AVG_SQ, SLOT_ADAM_STEP];
+pub use apr_model::checkpoint::{
+    SLOT_ADAM_STEP, SLOT_EXP_AVG, SLOT_EXP_AVG_SQ, SLOT_MOMENTUM, SLOTS,
+};
 
 /// The state of one parameter.
 #[derive(Debug, Clone)]

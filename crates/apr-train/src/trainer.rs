@@ -341,7 +341,7 @@ impl Trainer {
         let model = Model::new(&config, &device)?;
         if let Some(path) = &config.schedule.init_weights {
             let ck = Checkpoint::read(path)?;
-            ck.load_model(&model, false)?;
+            ck.load_vars(&model.named_vars(), false)?;
             tracing::info!(path = %path.display(), "initial weights loaded");
         }
         let options = SampleOptions {
@@ -411,8 +411,9 @@ impl Trainer {
         config.schedule.init_weights = None;
         let mut t = Trainer::new(config, data, checkpoint_dir)?;
         t.config = ck.config().clone();
-        ck.load_model(&t.model, true)?;
-        t.optimiser.set_state(&ck.optimiser_state(&t.model)?)?;
+        ck.load_vars(&t.model.named_vars(), true)?;
+        t.optimiser
+            .set_state(&ck.optimiser_state(&t.model.trainable_vars())?)?;
         t.state = state;
         tracing::info!(
             path = %checkpoint.display(),
@@ -887,7 +888,9 @@ impl Trainer {
         }
         let file = format!("{stage_name}-best.safetensors");
         match self.checkpoint_path(&file) {
-            Some(p) if p.is_file() => Checkpoint::read(&p)?.load_model(&self.model, true),
+            Some(p) if p.is_file() => {
+                Checkpoint::read(&p)?.load_vars(&self.model.named_vars(), true)
+            }
             _ => {
                 tracing::warn!(
                     stage = stage_name,

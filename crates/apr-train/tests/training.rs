@@ -189,7 +189,9 @@ fn check_exact_resume(config: ExperimentConfig) {
         OptimiserKind::Sgd => &["momentum"],
         _ => &["exp_avg", "exp_avg_sq", "adam_step"],
     };
-    let state = resumed.optimiser_state(ref_run.model()).unwrap();
+    let state = resumed
+        .optimiser_state(&ref_run.model().trainable_vars())
+        .unwrap();
     assert!(!state.is_empty());
     assert!(
         state
@@ -475,4 +477,57 @@ fn fcgf_learns_to_match_a_fixed_pair_set() {
         curve[k..].iter().all(|&h| h > 1.4 * initial.mean_hit_ratio),
         "{curve:?}"
     );
+}
+
+/// Inference (`apr_model::Encoder`) runs the encoder that training built and saved: its seeded
+/// initial weights are the training model's, and `encoder.safetensors` as `save_encoder`
+/// writes it loads back to the trained model's descriptors.
+#[test]
+fn the_inference_encoder_is_the_trained_encoder() {
+    let config = common::tiny_config(Method::Apr, 1);
+    let model = apr_train::Model::new(&config, &candle_core::Device::Cpu).unwrap();
+    let coords: Vec<[i32; 3]> = (0..60).map(|i| [i % 5, (i / 5) % 4, i / 20]).collect();
+    let ones = vec![1.0f32; coords.len()];
+    let describe = |d: candle_core::Result<Tensor>| -> Vec<f32> {
+        d.unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let initial = describe(
+        model
+            .describe(&coords, &ones)
+            .map_err(|e| candle_core::Error::Msg(e.to_string())),
+    );
+    let random = apr_model::Encoder::random(&config).unwrap();
+    assert_eq!(
+        describe(
+            random
+                .describe(&coords, &ones)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))
+        ),
+        initial,
+        "seeded initial weights"
+    );
+    // "Train": move every weight, then save and load the encoder.
+    for (_, var) in model.named_vars() {
+        var.set(&(var.as_tensor() * 1.25).unwrap()).unwrap();
+    }
+    let trained = describe(
+        model
+            .describe(&coords, &ones)
+            .map_err(|e| candle_core::Error::Msg(e.to_string())),
+    );
+    assert_ne!(trained, initial);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("encoder.safetensors");
+    apr_train::checkpoint::save_encoder(&path, &config, &model).unwrap();
+    let loaded = apr_model::Encoder::load(&path).unwrap();
+    assert_eq!(
+        describe(
+            loaded
+                .describe(&coords, &ones)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))
+        ),
+        trained,
+        "encoder.safetensors"
+    );
+    assert_eq!(loaded.config(), &config);
 }

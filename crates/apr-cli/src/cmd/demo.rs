@@ -50,8 +50,8 @@ use apr_data::{
     AprPairConfig, Dataset, DistilledPair, Pair, PairList, PoseSource, SequenceOptions, StartFrame,
     Step, distill_apr,
 };
+use apr_model::eval::{EvalConfig, EvalMethod, EvalReport, NamedCriterion};
 use apr_sim::{SimConfig, Simulation, sequence_seed};
-use apr_train::eval::{EvalConfig, EvalMethod, EvalReport, NamedCriterion};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::eval::{
@@ -232,7 +232,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         methods.push(EvalMethod::encoder(name.clone(), enc));
     }
     if let (true, Some(config)) = (args.random_init, &fcgf_config) {
-        let untrained = apr_train::Encoder::random(config)?;
+        let untrained = apr_model::Encoder::random(config)?;
         methods.push(EvalMethod::encoder("FCGF untrained", untrained));
     }
     let per_bin = args
@@ -415,7 +415,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             log: &mut log,
             reused: done.len(),
         };
-        apr_train::eval::evaluate_from(
+        apr_model::eval::evaluate_from(
             &methods,
             &list.pairs,
             &mut source,

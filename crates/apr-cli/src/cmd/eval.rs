@@ -27,7 +27,7 @@
 //!
 //! Writes into `--out` (default `RUN/eval` with one `--run`, else `runs/eval`):
 //! `pairs.csv` (the list evaluated), `results.csv` (one row per pair and method, columns in
-//! `apr_train::eval::report::CSV_COLUMNS`), `report.md` (Table 1 and Table 3 of the paper),
+//! `apr_model::eval::report::CSV_COLUMNS`), `report.md` (Table 1 and Table 3 of the paper),
 //! `report.json` (everything, for scripts), `rr_vs_distance.png` (RR per distance bin, one
 //! line per method) and `bev/<method>-{best,worst}.png` (the source under the estimate in
 //! orange over the target in blue).
@@ -52,11 +52,11 @@ use apr_data::{
     AprPairConfig, Dataset, Pair, PairList, PairRule, Sequence, SequenceOptions, Splits,
     StartFrame, Step, distill_dataset,
 };
-use apr_train::eval::{
+use apr_model::eval::{
     EvalConfig, EvalMethod, EvalObserver, EvalReport, NamedCriterion, PairRecord, PairSource,
     PairStatus, records_csv,
 };
-use apr_train::{Encoder, ExperimentConfig};
+use apr_model::{Encoder, ExperimentConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::plot::{LineChart, Series};
@@ -255,7 +255,7 @@ pub fn add_untrained(methods: &mut Vec<EvalMethod>) -> anyhow::Result<()> {
     let mut seen: Vec<(String, u64)> = Vec::new();
     let mut extra = Vec::new();
     for m in methods.iter() {
-        if let apr_train::eval::MethodKind::Encoder(enc) = &m.kind {
+        if let apr_model::eval::MethodKind::Encoder(enc) = &m.kind {
             let c = enc.config();
             let key = (
                 format!("{:?} {:?}", c.model.encoder, c.data.max_range),
@@ -501,10 +501,10 @@ pub fn rr_chart(report: &EvalReport) -> LineChart {
                     .bins
                     .iter()
                     .map(|b| {
-                        apr_train::eval::stats::wilson_interval(
+                        apr_model::eval::stats::wilson_interval(
                             b.num_successful,
                             b.num_pairs,
-                            apr_train::eval::stats::Z95,
+                            apr_model::eval::stats::Z95,
                         )
                         .map(|[lo, hi]| (100.0 * lo, 100.0 * hi))
                     })
@@ -909,14 +909,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         cfg.icp = Some(apr_register::IcpConfig::default());
     }
     cfg.bin_criterion = NamedCriterion::Normal;
-    cfg.heading_search = args.heading_search.map(|n| apr_train::eval::HeadingSearch {
+    cfg.heading_search = args.heading_search.map(|n| apr_model::eval::HeadingSearch {
         num_headings: n,
         probe_iterations: args.heading_probe_iterations,
         probe_points: args.heading_probe_points,
         finalists: args.heading_finalists,
         probe: match args.heading_probe {
-            HeadingProbeArg::Ransac => apr_train::eval::HeadingProbe::Ransac,
-            HeadingProbeArg::Mutual => apr_train::eval::HeadingProbe::MutualMatches,
+            HeadingProbeArg::Ransac => apr_model::eval::HeadingProbe::Ransac,
+            HeadingProbeArg::Mutual => apr_model::eval::HeadingProbe::MutualMatches,
         },
     });
     eprintln!(
@@ -931,7 +931,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut turned;
     let source: &mut dyn PairSource = match args.turn_seed {
         Some(seed) => {
-            turned = apr_train::eval::Turned::new(&mut plain, seed);
+            turned = apr_model::eval::Turned::new(&mut plain, seed);
             &mut turned
         }
         None => &mut plain,
@@ -952,7 +952,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             log: &mut log,
             reused: done.len(),
         };
-        apr_train::eval::evaluate_from(&methods, &list.pairs, source, &cfg, &mut observer, &done)
+        apr_model::eval::evaluate_from(&methods, &list.pairs, source, &cfg, &mut observer, &done)
     };
     progress.finish();
     let report = report?;

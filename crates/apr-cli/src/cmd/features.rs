@@ -13,7 +13,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use apr_train::Encoder;
+use apr_model::Encoder;
 
 /// Arguments of `apr features`.
 #[derive(Debug, clap::Args)]

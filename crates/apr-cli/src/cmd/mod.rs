@@ -16,11 +16,11 @@ pub mod train;
 pub mod view;
 
 /// Reads an experiment config file, naming it in errors (only binaries read config files).
-pub fn read_config(path: &std::path::Path) -> anyhow::Result<apr_train::ExperimentConfig> {
+pub fn read_config(path: &std::path::Path) -> anyhow::Result<apr_model::ExperimentConfig> {
     use anyhow::Context as _;
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(apr_train::ExperimentConfig::from_toml_str(
+    Ok(apr_model::ExperimentConfig::from_toml_str(
         &text,
         &path.display().to_string(),
     )?)

@@ -397,8 +397,8 @@ fn run_learned(
 ) -> anyhow::Result<()> {
     let encoder = super::eval::load_encoder(weights)?;
     let voxel = encoder.config().data.voxel_size;
-    let method = apr_train::eval::EvalMethod::encoder("learned", encoder);
-    let mut cfg = apr_train::eval::EvalConfig::default();
+    let method = apr_model::eval::EvalMethod::encoder("learned", encoder);
+    let mut cfg = apr_model::eval::EvalConfig::default();
     cfg.ransac.max_iterations = args.ransac_iterations;
     cfg.ransac.seed = args.seed;
     cfg.estimators = vec![args.estimator];
@@ -406,7 +406,7 @@ fn run_learned(
         cfg.icp = Some(apr_register::IcpConfig::default());
     }
     let (s, t, reg) =
-        apr_train::eval::register_pair(&method, source, target, &cfg).context("registering")?;
+        apr_model::eval::register_pair(&method, source, target, &cfg).context("registering")?;
     let mut time_ms = vec![
         ("descriptors", 1e3 * (s.seconds + t.seconds)),
         ("matching", 1e3 * reg.matching_seconds),

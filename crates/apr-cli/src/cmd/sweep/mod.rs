@@ -42,7 +42,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use apr_train::eval::EvalReport;
+use apr_model::eval::EvalReport;
 
 use spec::{Plan, Run, Spec};
 use table::{Measure, Row};
@@ -52,7 +52,7 @@ use table::{Measure, Row};
 pub struct Args {
     /// The sweep spec (TOML; `configs/sweeps/`).
     pub spec: PathBuf,
-    /// Folder of sweeps: this one writes into SWEEPS_DIR/<name>/.
+    /// Folder of sweeps: this one writes into `SWEEPS_DIR/<name>/`.
     #[arg(long, default_value = "runs/sweeps")]
     pub sweeps_dir: PathBuf,
     /// List the points, what each has done and the estimated time left; run nothing.
@@ -104,7 +104,7 @@ fn encoder_path(sweep: &Path, run: &Run, state: Option<&State>) -> PathBuf {
 fn trained_elsewhere(
     sweeps_dir: &Path,
     sweep: &Path,
-    config: &apr_train::ExperimentConfig,
+    config: &apr_model::ExperimentConfig,
 ) -> Option<PathBuf> {
     let mut found: Vec<PathBuf> = Vec::new();
     for other in std::fs::read_dir(sweeps_dir).ok()?.flatten() {
@@ -116,7 +116,7 @@ fn trained_elsewhere(
             let dir = run.path();
             if dir.join("checkpoints/encoder.safetensors").is_file()
                 && let Ok(theirs) = super::read_config(&dir.join("config.toml"))
-                && (apr_train::ExperimentConfig {
+                && (apr_model::ExperimentConfig {
                     name: config.name.clone(),
                     ..theirs
                 }) == *config
@@ -184,7 +184,7 @@ fn state(sweeps_dir: &Path, sweep: &Path, run: &Run) -> anyhow::Result<State> {
     if ck.join("encoder.safetensors").is_file() {
         return Ok(State::Done);
     }
-    let step = apr_train::Checkpoint::read(&ck.join("last.safetensors"))
+    let step = apr_model::Checkpoint::read(&ck.join("last.safetensors"))
         .ok()
         .and_then(|c| c.state().map(|s| s.global_step))
         .unwrap_or(0);

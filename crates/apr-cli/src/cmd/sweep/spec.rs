@@ -14,8 +14,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail, ensure};
-use apr_train::ExperimentConfig;
-use apr_train::eval::NamedCriterion;
+use apr_model::ExperimentConfig;
+use apr_model::eval::NamedCriterion;
 use serde::{Deserialize, Serialize};
 use toml::{Table, Value};
 
@@ -1009,7 +1009,7 @@ weights = "models/fcgf-synth.safetensors"
         );
         let fcgf = plan.runs[2].config.as_ref().unwrap();
         assert_eq!(fcgf.seed, 1);
-        assert_eq!(fcgf.model.method, apr_train::Method::Fcgf);
+        assert_eq!(fcgf.model.method, apr_model::Method::Fcgf);
         assert!(plan.runs[3].config.is_none());
         assert_eq!(plan.points.len(), 2 * 2 * 2);
         let folders: Vec<&str> = plan.evaluations.iter().map(|e| e.folder.as_str()).collect();

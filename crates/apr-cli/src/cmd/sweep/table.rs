@@ -8,8 +8,8 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-use apr_train::eval::stats::{Z95, wilson_interval};
-use apr_train::eval::{EvalReport, NamedCriterion};
+use apr_model::eval::stats::{Z95, wilson_interval};
+use apr_model::eval::{EvalReport, NamedCriterion};
 use serde::Serialize;
 
 use super::spec::Plan;
