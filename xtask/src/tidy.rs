@@ -46,6 +46,7 @@ pub const ALLOWED_EDGES: &[(&str, &str)] = &[
     ("apr-cli", "apr-backbone"),
     ("apr-cli", "apr-model"),
     ("apr-cli", "apr-train"),
+    ("apr-tests", "apr-cloud"),
     ("xtask", "apr-cloud"),
     ("xtask", "apr-data"),
 ];
@@ -86,6 +87,90 @@ pub fn layering_problems(metadata: &serde_json::Value) -> Vec<String> {
                     "layering: {name} depends on {dep}; the geometry crates stay free of candle"
                 ));
             }
+        }
+    }
+    problems
+}
+
+/// The code map of `docs/ARCHITECTURE.md`: rows `| layer | crate | depends on | candle |`, the
+/// crate's name first in its cell and the workspace crates it depends on listed, comma-separated,
+/// in the third (`–` for none). Returns (crate, dependencies, candle) per row.
+pub fn drawn_layers(architecture: &str) -> Vec<(String, Vec<String>, bool)> {
+    let mut rows = Vec::new();
+    for line in architecture.lines() {
+        let cells: Vec<&str> = line
+            .trim()
+            .trim_matches('|')
+            .split('|')
+            .map(str::trim)
+            .collect();
+        let [layer, krate, deps, candle] = cells.as_slice() else {
+            continue;
+        };
+        if layer.parse::<u32>().is_err() {
+            continue;
+        }
+        let name = krate.split_whitespace().next().unwrap_or("").to_string();
+        let deps = if *deps == "–" || deps.is_empty() {
+            Vec::new()
+        } else {
+            deps.split(',').map(|d| d.trim().to_string()).collect()
+        };
+        rows.push((name, deps, *candle == "yes"));
+    }
+    rows
+}
+
+/// Differences between the drawn code map and `metadata`'s normal workspace edges (and its
+/// candle column and the crates' actual candle dependencies).
+pub fn drawing_problems(architecture: &str, metadata: &serde_json::Value) -> Vec<String> {
+    let mut problems = Vec::new();
+    let packages = metadata["packages"].as_array().cloned().unwrap_or_default();
+    let members: Vec<String> = packages
+        .iter()
+        .filter_map(|p| p["name"].as_str().map(String::from))
+        .collect();
+    let drawn = drawn_layers(architecture);
+    for p in &packages {
+        let name = p["name"].as_str().unwrap_or("?");
+        let normal = |d: &&serde_json::Value| d["kind"].is_null();
+        let mut actual: Vec<String> = p["dependencies"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(normal)
+            .filter_map(|d| d["name"].as_str())
+            .filter(|d| members.iter().any(|m| m == d))
+            .map(String::from)
+            .collect();
+        let candle = p["dependencies"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(normal)
+            .any(|d| d["name"].as_str().is_some_and(|n| n.starts_with("candle")));
+        let Some((_, deps, drawn_candle)) = drawn.iter().find(|(n, _, _)| n == name) else {
+            problems.push(format!(
+                "docs/ARCHITECTURE.md: `{name}` has no row in the code map's layer table"
+            ));
+            continue;
+        };
+        let mut deps = deps.clone();
+        actual.sort();
+        deps.sort();
+        if actual != deps {
+            problems.push(format!(
+                "docs/ARCHITECTURE.md: the code map draws {name} → [{}], cargo metadata says [{}]",
+                deps.join(", "),
+                actual.join(", ")
+            ));
+        }
+        if candle != *drawn_candle {
+            problems.push(format!(
+                "docs/ARCHITECTURE.md: the code map says {name} {} candle; it {}",
+                if *drawn_candle { "uses" } else { "is free of" },
+                if candle { "depends on it" } else { "does not" }
+            ));
         }
     }
     problems
@@ -207,7 +292,9 @@ pub fn check(root: &Path) -> anyhow::Result<Vec<String>> {
         }
     }
     if root.join("Cargo.toml").is_file() && root.join("Cargo.lock").is_file() {
-        problems.extend(layering_problems(&cargo_metadata(root)?));
+        let metadata = cargo_metadata(root)?;
+        problems.extend(layering_problems(&metadata));
+        problems.extend(drawing_problems(&arch, &metadata));
     }
     problems.sort();
     Ok(problems)
@@ -240,6 +327,38 @@ mod tests {
         assert_eq!(p.len(), 2, "{p:?}");
         assert!(p[0].contains("apr-cloud depends on apr-train"), "{p:?}");
         assert!(p[1].contains("candle-core"), "{p:?}");
+    }
+
+    #[test]
+    fn the_drawn_code_map_must_be_cargo_metadata() {
+        let arch = "| layer | crate | depends on | candle |\n| --- | --- | --- | --- |\n\
+                    | 0 | apr-cloud | – | no |\n| 1 | apr-sim (simulator) | apr-cloud | no |\n";
+        let meta = |sim_deps: serde_json::Value| {
+            serde_json::json!({ "packages": [
+                { "name": "apr-cloud", "dependencies": [ { "name": "rayon", "kind": null } ] },
+                { "name": "apr-sim", "dependencies": sim_deps },
+            ]})
+        };
+        let ok = meta(serde_json::json!([
+            { "name": "apr-cloud", "kind": null },
+            { "name": "apr-cloud", "kind": "dev" },
+        ]));
+        assert!(super::drawing_problems(arch, &ok).is_empty());
+        // An edge cargo has and the drawing lacks, and candle where the table says none.
+        let bad = meta(serde_json::json!([
+            { "name": "candle-core", "kind": null },
+        ]));
+        let p = super::drawing_problems(arch, &bad);
+        assert_eq!(p.len(), 2, "{p:?}");
+        assert!(
+            p[0].contains("apr-sim → [apr-cloud], cargo metadata says []"),
+            "{p:?}"
+        );
+        assert!(p[1].contains("apr-sim is free of candle"), "{p:?}");
+        // A crate without a row.
+        let extra =
+            serde_json::json!({ "packages": [ { "name": "apr-new", "dependencies": [] } ] });
+        assert!(super::drawing_problems(arch, &extra)[0].contains("`apr-new` has no row"));
     }
 
     #[test]
