@@ -19,8 +19,10 @@ fn through_apr_model(kind: EstimatorKind, swap: bool) -> PoseError {
     };
     let v = fpfh_voxel_for(s.len());
     assert_eq!(v, 0.6, "about 7 600 points get the sparse-scan voxel");
-    let mut cfg = EvalConfig::default();
-    cfg.estimators = vec![kind];
+    let mut cfg = EvalConfig {
+        estimators: vec![kind],
+        ..EvalConfig::default()
+    };
     cfg.scale_fpfh_estimators(v);
     let (ds, dt, r) = register_pair(&EvalMethod::fpfh_at(v), &s, &t, &cfg).unwrap();
     assert!(
