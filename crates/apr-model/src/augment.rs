@@ -1,5 +1,6 @@
-//! Training augmentation of FCGF_APR's KITTI loader (method-spec §3.4, §5.5 steps 4 and 6, §7),
-//! with its unit bugs fixed by default and each reproducible behind a named option.
+//! Training augmentation of FCGF_APR's KITTI loader (`lib/complement_data_loader.py`, with
+//! FCGF's `sample_random_trans` and `Jitter`; docs/REFERENCES.md, the augmentation row), with
+//! its unit bugs fixed by default and each reproducible behind a named option.
 //!
 //! Per pair, in this draw order from the pair's own ChaCha8 stream:
 //! 1. for the source, then the target key frame: a rotation by `θ = range·(u − ½)` about the
@@ -78,7 +79,8 @@ pub struct AugmentationConfig {
 
 impl Default for AugmentationConfig {
     /// FCGF_APR's KITTI training loader (`use_random_scale`, `Jitter`, the hard-coded
-    /// `test_augmentation` rotation; method-spec §7) with quirks 2 and 3 fixed.
+    /// `test_augmentation` rotation; docs/REFERENCES.md, the augmentation row) with quirks 2
+    /// and 3 fixed.
     fn default() -> Self {
         AugmentationConfig {
             enabled: true,

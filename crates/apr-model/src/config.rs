@@ -1,4 +1,5 @@
-//! The experiment config: one typed, serde struct per section (method-spec §3.6, §5.10, §5.11).
+//! The experiment config: one typed, serde struct per section (the settings of FCGF_APR's
+//! `config.py` and scripts; docs/REFERENCES.md, 'Protocol by protocol').
 //!
 //! ```toml
 //! name = "fcgf-apr-a-kitti"
@@ -13,8 +14,9 @@
 //! ```
 //!
 //! Every section rejects unknown keys and defaults to the paper's FCGF+APR(a) KITTI setting
-//! (FCGF_APR `scripts/train_apr_kitti.sh`, method-spec §5.11); each field's doc names its unit
-//! in brackets and, where it departs from the reference code, which value reproduces it.
+//! (FCGF_APR `scripts/train_apr_kitti.sh` over the defaults of its `config.py`; docs/REFERENCES.md,
+//! the row of that script's settings); each field's doc names its unit in brackets and, where it
+//! departs from the reference code, which value reproduces it.
 //! Relative paths are resolved by the caller (`apr train`: against its working directory).
 
 use std::path::PathBuf;
@@ -35,7 +37,7 @@ pub enum Method {
     /// FCGF alone: the encoder with the hardest-contrastive loss (`L = L_ML`).
     Fcgf,
     /// FCGF+APR: the encoder, the decoder of `[decoder]` and `L = L_ML + λ1·L_CD + λ2·L_L2`
-    /// against each key frame's aggregated point cloud (paper §3).
+    /// against each key frame's aggregated point cloud (paper §4.2–§4.3).
     Apr,
 }
 
@@ -67,7 +69,7 @@ pub struct ExperimentConfig {
 
 impl Default for ExperimentConfig {
     /// FCGF+APR(a) on KITTI as FCGF_APR `scripts/train_apr_kitti.sh` trains it, with the
-    /// paper's two-stage schedule (§4 "Training Strategy").
+    /// paper's two-stage schedule (§5 "Training Strategy").
     fn default() -> Self {
         ExperimentConfig {
             name: "fcgf-apr-a-kitti".to_string(),
@@ -90,14 +92,15 @@ pub struct ModelConfig {
     /// FCGF alone or FCGF+APR.
     pub method: Method,
     /// The FCGF encoder (`apr_backbone::FcgfConfig`; its input must be 1 channel, the
-    /// constant-one features of method-spec §3.2).
+    /// constant-one features of FCGF's KITTI loader; docs/REFERENCES.md, the voxelization row).
     pub encoder: FcgfConfig,
 }
 
 impl Default for ModelConfig {
-    /// FCGF+APR with `ResUNetFatBN`, 32-d normalised descriptors: the encoder of FCGF_APR's
-    /// KITTI scripts (method-spec §1; the APR script's `MODEL_N_OUT` default is 128 while its
-    /// README's model paths say 32 — set `encoder.out_channels` for the other).
+    /// FCGF+APR with `ResUNetFatBN`, 32-d normalised descriptors: the encoder of FCGF_APR's KITTI
+    /// scripts (docs/REFERENCES.md, the row on which encoder APR trains; the APR script's
+    /// `MODEL_N_OUT` default is 128 while its README's model paths say 32 — set
+    /// `encoder.out_channels` for the other).
     fn default() -> Self {
         ModelConfig {
             method: Method::Apr,
@@ -125,7 +128,8 @@ pub struct PairSelectionConfig {
 }
 
 impl Default for PairSelectionConfig {
-    /// `prepare_kitty_ply` of FCGF_APR (method-spec §5.3).
+    /// `prepare_kitty_ply` of FCGF_APR `lib/complement_data_loader.py` (docs/REFERENCES.md, the
+    /// pair-selection row).
     fn default() -> Self {
         PairSelectionConfig {
             seed: 0,
@@ -144,7 +148,8 @@ pub struct DataConfig {
     /// Dataset root \[path\]: KITTI odometry / SemanticKITTI (`sequences/NN/…`), the output of
     /// `apr synth`, or a converted nuScenes root.
     pub root: PathBuf,
-    /// Where the LiDAR poses come from (APR: SemanticKITTI poses, method-spec §5.2).
+    /// Where the LiDAR poses come from (APR: SemanticKITTI poses; docs/REFERENCES.md, the row on
+    /// APR's poses).
     pub pose_source: PoseSource,
     /// Training sequences \[names\] (KITTI: 00–05).
     pub train_sequences: Vec<String>,
@@ -167,7 +172,7 @@ pub struct DataConfig {
     pub min_positive_pairs: usize,
     /// Pairs drawn per epoch \[pairs\]; `None` = all (the reference). A CPU-budget knob.
     pub max_pairs_per_epoch: Option<usize>,
-    /// The aggregated point clouds (APG: ψ, α, crop, voxelization; paper §3.2).
+    /// The aggregated point clouds (APG: ψ, α, crop, voxelization; paper §4.1).
     pub aggregate: AggregateConfig,
     /// A folder for APCs cached on disk between runs \[path\]; `None` builds them in memory.
     pub apc_cache_dir: Option<PathBuf>,
@@ -181,7 +186,7 @@ pub struct DataConfig {
 
 impl Default for DataConfig {
     /// KITTI with SemanticKITTI poses, train 00–05 / val 06–07, voxel 0.3 m, ψ = 3, α = 10 m
-    /// (method-spec §5.3–§5.5, §6).
+    /// (FCGF_APR's KITTI loader; docs/REFERENCES.md, the rows on splits, pair selection and APCs).
     fn default() -> Self {
         let names = |r: std::ops::RangeInclusive<u32>| r.map(|n| format!("{n:02}")).collect();
         DataConfig {
@@ -271,7 +276,8 @@ pub enum LrSchedule {
 
 impl Default for OptimiserConfig {
     /// FCGF/FCGF_APR: `SGD(lr 0.1, momentum 0.8, weight_decay 1e-4)`, `ExponentialLR(0.99)`
-    /// (method-spec §3.6, §5.10).
+    /// (FCGF `config.py`, FCGF_APR `scripts/train_apr_kitti.sh`; docs/REFERENCES.md, the training
+    /// row).
     fn default() -> Self {
         OptimiserConfig {
             kind: OptimiserKind::Sgd,
@@ -323,7 +329,8 @@ pub struct ScheduleConfig {
     pub batch_size: usize,
     /// The stages, run in order. Each stage after the first starts from the previous
     /// stage's weights only: fresh optimiser state, learning rate back to its initial
-    /// value, epoch counter from 0 (APR's `--finetune_restart`, method-spec §5.10).
+    /// value, epoch counter from 0 (FCGF_APR's `--finetune_restart`; docs/REFERENCES.md, the
+    /// two-stage row).
     pub stages: Vec<StageConfig>,
     /// Which weights of the previous stage a later stage starts from.
     pub stage_init: StageInit,
@@ -343,9 +350,10 @@ pub struct ScheduleConfig {
 
 impl Default for ScheduleConfig {
     /// Batch 4 (FCGF_APR scripts); pretrain on [5, 20] m, then finetune on [5, 50] m, 200
-    /// epochs each (the paper's §4 "Training Strategy": finetuning on [5, d2] for d2 ≥ 30;
-    /// the d2 and epoch counts behind the published models are UNVERIFIED, method-spec §5.10,
-    /// and 50 m covers the widest range the paper evaluates).
+    /// epochs each (the paper's §5 "Training Strategy": finetuning on [5, d2] for d2 ≥ 30;
+    /// neither the paper nor the scripts give the d2 and epoch counts behind the published
+    /// models, docs/REFERENCES.md, the two-stage row, and 50 m covers the widest range the paper
+    /// evaluates).
     fn default() -> Self {
         ScheduleConfig {
             batch_size: 4,
@@ -372,7 +380,8 @@ impl Default for ScheduleConfig {
     }
 }
 
-/// Validation: FCGF's feature-match recall on sampled points (method-spec §3.7).
+/// Validation: FCGF's feature-match recall on sampled points (FCGF `lib/trainer.py`;
+/// docs/REFERENCES.md, the validation row).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvaluationConfig {
@@ -389,13 +398,14 @@ pub struct EvaluationConfig {
     /// Validate once before the first epoch of each stage (FCGF does).
     pub validate_before_training: bool,
     /// Apply the training rotation (and centring) to validation pairs too: FCGF_APR's KITTI
-    /// loader hard-codes `test_augmentation = True` (method-spec §5.15 quirk 1). Off by
+    /// loader hard-codes `test_augmentation = True` (quirk 1 of docs/REFERENCES.md). Off by
     /// default; `true` reproduces it.
     pub augment: bool,
 }
 
 impl Default for EvaluationConfig {
-    /// FCGF's `_valid_epoch` with APR's `hit_ratio_thresh = 0.3` (method-spec §3.7, §5.11).
+    /// FCGF's `_valid_epoch` with APR's `hit_ratio_thresh = 0.3` (FCGF_APR
+    /// `scripts/train_apr_kitti.sh`; docs/REFERENCES.md, the validation row).
     fn default() -> Self {
         EvaluationConfig {
             num_points: 5000,

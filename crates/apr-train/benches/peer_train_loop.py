@@ -16,7 +16,8 @@ prints them side by side with `models/fcgf-synth/metrics.jsonl`, apr's curve of 
     python3 crates/apr-train/benches/compare_curves.py models/fcgf-synth/metrics.jsonl \\
         $PEERS_ROOT/peer_fcgf_synth.jsonl
 
-($PEERS_ROOT: where ../shared/peers/install_all.sh and build_me.sh put the venv with torch and ME;
+($PEERS_ROOT: the folder where the peers' setup scripts `install_all.sh` and `build_me.sh` put the
+venv with torch and ME, docs/REFERENCES.md 'Peer benchmarks';
 `--self-test` checks the port of apr's random streams against the test vectors of rand_chacha and
 rand 0.10 and needs numpy only.) Those two `apr distill` runs give exactly the pairs apr's trainer
 distils itself for the stage (same rule, seed 0, sequences in the config's order; the window is

@@ -9,10 +9,12 @@ comes from one session:
         ../shared/data/kitti-00/sequences/00/velodyne/000010.bin \\
         ../shared/data/kitti-00/sequences/00/velodyne/000010.bin --repeats 5
 
-($PEERS_ROOT: where ../shared/peers/install_all.sh and build_me.sh put the venv with torch and ME.)
+($PEERS_ROOT: the folder where the peers' setup scripts `install_all.sh` and `build_me.sh` put the
+venv with torch and ME; docs/REFERENCES.md, 'Peer benchmarks'.)
 
-What one step does, as in apr's `train_step` with the bench's defaults (method-spec §3, §5): both scans
-voxelised at 0.3 m (one point per voxel, the feature a constant 1); positives = voxel pairs within
+What one step does, as in apr's `train_step` with the bench's defaults (FCGF's hardest-contrastive
+trainer and FCGF_APR's `GenerativePairTrainer`; docs/REFERENCES.md, 'Protocol by protocol'): both
+scans voxelised at 0.3 m (one point per voxel, the feature a constant 1); positives = voxel pairs within
 0.45 m under the identity pose (the two scans are one frame here); the encoder on the source, then on
 the target (FCGF runs it twice); the hardest-contrastive loss (1024 positives, 256 hardest-negative
 candidates per cloud, margins 0.1 / 1.4, false negatives masked); the APR(a) decoder

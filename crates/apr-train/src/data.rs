@@ -1,5 +1,6 @@
 //! From sequences to network inputs: pairs per stage, and per pair the voxelized key frames, their
-//! APCs, the positive voxel pairs and the augmentation (method-spec §3.2–§3.4, §5.3–§5.5).
+//! APCs, the positive voxel pairs and the augmentation (FCGF `lib/data_loaders.py`, FCGF_APR
+//! `lib/complement_data_loader.py`; docs/REFERENCES.md, 'Protocol by protocol').
 //!
 //! The trainer never opens dataset folders: the caller hands it [`NamedSource`]s (an
 //! `apr_data::Sequence`, an `apr_aggregate::InMemorySequence`, anything implementing
@@ -91,7 +92,8 @@ pub struct PairRef {
     pub t1: usize,
 }
 
-/// APR's distillation of every source with `config` (method-spec §5.3).
+/// APR's distillation of every source with `config` (`prepare_kitty_ply`; docs/REFERENCES.md,
+/// the pair-selection row).
 pub fn distill_pairs(
     sources: &[NamedSource],
     config: &apr_data::AprPairConfig,

@@ -1,6 +1,7 @@
-//! Training of FCGF and FCGF+APR: the loop, the optimiser, checkpoint writing and validation (Liu et al., *APR: Online Distant Point Cloud Registration through Aggregated
-//! Point Cloud Reconstruction*, IJCAI 2023, §3 "Loss Formulation" and §4 "Training Strategy";
-//! method-spec §3.4, §3.6, §3.7, §5.9–§5.11, §7).
+//! Training of FCGF and FCGF+APR: the loop, the optimiser, checkpoint writing and validation
+//! (Liu et al., *APR: Online Distant Point Cloud Registration through Aggregated Point Cloud
+//! Reconstruction*, IJCAI 2023, §4.3 "Loss Formulation" and §5 "Training Strategy"; the upstream
+//! file behind each step is in docs/REFERENCES.md, 'Protocol by protocol').
 //!
 //! * [`ExperimentConfig`] (defined in `apr-model`, re-exported here with the checkpoint format,
 //!   the augmentation settings, the random streams and the error type: what a checkpoint holds
@@ -10,7 +11,7 @@
 //!   epochs of shuffled batches of pairs, per batch the encoder on both key frames,
 //!   the hardest-contrastive loss on positives within 1.5 voxels (0.45 m), and for APR the
 //!   decoder's `φ·N` points against each key frame's APC by Chamfer distance plus the offset
-//!   L2 (`L = L_ML + λ1·L_CD + λ2·L_L2`, paper Eq. 1–2), then SGD. Validation by
+//!   L2 (`L = L_ML + λ1·L_CD + λ2·L_L2`, paper §4.3 Eq. (1)/(2)), then SGD. Validation by
 //!   feature-match recall each epoch, best and last checkpoints.
 //! * [`Optimiser`]: PyTorch's SGD (the reference's: momentum 0.8, weight decay 1e-4 added to
 //!   the gradient, buffer `b = μ·b + g`, dampening 0, no Nesterov), Adam or AdamW

@@ -1,6 +1,7 @@
 //! The trained model: the FCGF encoder and, for APR, the decoder, in one `VarMap` with the
 //! prefixes `encoder.` and `decoder.` (so the encoder's names after the prefix are FCGF's
-//! `state_dict` keys), and the loss of a batch (method-spec §5.9):
+//! `state_dict` keys), and the loss of a batch (FCGF_APR `lib/complement_trainer.py`,
+//! `GenerativePairTrainer`; docs/REFERENCES.md, the total-loss row):
 //!
 //! `L = L_ML(F0, F1) + λ1·Σ_clouds CD(P̂, APC) + λ2·Σ_clouds mean ‖Δ‖²`
 //!

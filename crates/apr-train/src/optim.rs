@@ -1,5 +1,6 @@
 //! The optimisers, with PyTorch's semantics over candle `Var`s, and the learning-rate schedules
-//! (method-spec §3.6; candle-nn's `SGD` has no momentum).
+//! (FCGF's `config.py` settings, docs/REFERENCES.md, the training row; candle-nn's `SGD` has no
+//! momentum).
 //!
 //! For every parameter `θ` with a gradient `g`, [`OptimiserKind::Sgd`] is `torch.optim.SGD`
 //! (`maximize=False`):

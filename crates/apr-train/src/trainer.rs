@@ -1,4 +1,5 @@
-//! The training loop (method-spec §3.6–§3.7, §5.9–§5.10).
+//! The training loop (FCGF `lib/trainer.py`, FCGF_APR `lib/complement_trainer.py`; paper §5
+//! "Training Strategy"; docs/REFERENCES.md, the training, validation and two-stage rows).
 //!
 //! ```text
 //! for each stage (pretrain [5, 20] m, finetune [5, d2] m, …):

@@ -1,5 +1,6 @@
-//! Validation by feature-match recall, FCGF's model-selection metric (method-spec §3.7,
-//! `HardestContrastiveLossTrainer._valid_epoch` with `find_corr` and `evaluate_hit_ratio`).
+//! Validation by feature-match recall, FCGF's model-selection metric (FCGF `lib/trainer.py`,
+//! `HardestContrastiveLossTrainer._valid_epoch` with `find_corr` and `evaluate_hit_ratio`;
+//! docs/REFERENCES.md, the validation row).
 //!
 //! Per validation pair, with the encoder in evaluation mode (running statistics):
 //! 1. `min(N, num_points)` voxels are sampled without replacement from each cloud;

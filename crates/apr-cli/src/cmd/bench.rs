@@ -2,10 +2,10 @@
 //! `docs/PERFORMANCE.md` can be checked on another machine.
 //!
 //! `apr bench fcgf SCAN [--preset bn2c|fatbn] [--voxel 0.3] [--out-dim 32] [--repeats 5]
-//! [--threads N]` voxelizes the scan as FCGF does (method-spec §3.2), builds the FCGF encoder
-//! with seeded weights and prints the median wall time of a forward pass (evaluation mode,
-//! kernel maps built from scratch as for every new scan) and of a forward + backward pass
-//! (training mode, loss `Σ F ⊙ G`).
+//! [--threads N]` voxelizes the scan as FCGF does (`lib/data_loaders.py`; docs/REFERENCES.md,
+//! the voxelization row), builds the FCGF encoder with seeded weights and prints the median wall
+//! time of a forward pass (evaluation mode, kernel maps built from scratch as for every new scan)
+//! and of a forward + backward pass (training mode, loss `Σ F ⊙ G`).
 //!
 //! `apr bench train-step SOURCE TARGET [--config FILE] [--gt FILE] [--source-apc FILE
 //! --target-apc FILE] [--repeats 5]` times one training step on a pair of scans, split as in

@@ -696,10 +696,10 @@ fn peer_pair_name(pair: &Pair) -> String {
     format!("{}_{:06}_{:06}", slug(&pair.sequence), pair.t0, pair.t1)
 }
 
-/// Writes `pairs` in the layout of `../shared/peers` under `dir`: per pair a folder with the
-/// source (`t0`) and target (`t1`) scans as KITTI `.bin` and `gt.txt`, the 4 × 4
-/// `target_from_source`; `pairs.txt` lists the folders. Returns the number written; a pair
-/// that fails to load is an error naming it.
+/// Writes `pairs` under `dir` in the layout the peer scripts read (that of `gen_pairs.py`:
+/// docs/REFERENCES.md, 'Peer benchmarks'): per pair a folder with the source (`t0`) and target
+/// (`t1`) scans as KITTI `.bin` and `gt.txt`, the 4 × 4 `target_from_source`; `pairs.txt` lists the
+/// folders. Returns the number written; a pair that fails to load is an error naming it.
 pub fn export_pairs(dataset: &Dataset, pairs: &[Pair], dir: &Path) -> anyhow::Result<usize> {
     let mut source = DatasetSource::new(dataset);
     let mut names = String::new();

@@ -1,18 +1,18 @@
-//! `apr register SOURCE TARGET`: registers two scans with FPFH + a global estimator (+ ICP)
-//! through `apr-register` and prints the 4×4 `target_from_source`, the inliers, the
-//! iterations and the time of each stage; with `--gt FILE` (a 4×4 text matrix,
-//! `p_target = T · p_source`, as `../shared/peers/gen_pairs.py` writes `gt.txt`) also RRE, RTE
-//! and the verdict under each criterion; with `--out aligned.ply` both full clouds, the source
-//! aligned, coloured apart (source orange, target blue).
+//! `apr register SOURCE TARGET`: registers two scans with FPFH + a global estimator (+ ICP) through
+//! `apr-register` and prints the 4×4 `target_from_source`, the inliers, the iterations and the time
+//! of each stage; with `--gt FILE` (a 4×4 text matrix, `p_target = T · p_source`, as the peers'
+//! `gen_pairs.py` writes `gt.txt`: docs/REFERENCES.md, 'Peer benchmarks') also RRE, RTE and the
+//! verdict under each criterion; with `--out aligned.ply` both full clouds, the source aligned,
+//! coloured apart (source orange, target blue).
 //!
-//! The scans are voxelized as `apr eval` and training do (the first point of each voxel), so
-//! FPFH here and FPFH in `apr eval` see the same voxels, descriptors and matches, and go through
-//! the same estimators (`apr_register::register_features`). The estimator is the
-//! correspondence graph by default (`--estimator ransac` runs the
-//! project's FPFH RANSAC baseline, the recipe of `../shared/peers/bench_o3d_reg.py`). The voxel
-//! follows the scans' density unless `--voxel` gives it (`apr_register::fpfh_voxel_for`), and
-//! the voxel-dependent radii scale with it: normals 2 v / 30, FPFH 5 v / 100, RANSAC and ICP
-//! thresholds 2 v, the graph's inlier threshold and NMS radius 2 v and compatibility 4 v.
+//! The scans are voxelized as `apr eval` and training do (the first point of each voxel), so FPFH
+//! here and FPFH in `apr eval` see the same voxels, descriptors and matches, and go through the
+//! same estimators (`apr_register::register_features`). The estimator is the correspondence graph
+//! by default (`--estimator ransac` runs the project's FPFH RANSAC baseline, the recipe of the
+//! Open3D peer benchmark `bench_o3d_reg.py`; docs/REFERENCES.md, the FPFH baseline row). The voxel
+//! follows the scans' density unless `--voxel` gives it (`apr_register::fpfh_voxel_for`), and the
+//! voxel-dependent radii scale with it: normals 2 v / 30, FPFH 5 v / 100, RANSAC and ICP thresholds
+//! 2 v, the graph's inlier threshold and NMS radius 2 v and compatibility 4 v.
 //!
 //! With `--weights CKPT` (an encoder checkpoint of `apr train`) the descriptors are the learned
 //! encoder's, computed for every voxel as in training (the checkpoint's voxel size and range;

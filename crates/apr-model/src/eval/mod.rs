@@ -1,5 +1,6 @@
 //! Registration evaluation of descriptors on pair lists: the protocol of APR's testers
-//! (method-spec §5.13) with FPFH as a built-in baseline, and the tables of the paper
+//! (FCGF_APR `scripts/test_apr.py` and `scripts/test_fcgf.py`; docs/REFERENCES.md, the
+//! evaluation rows) with FPFH as a built-in baseline, and the tables of the paper
 //! (Table 1: RRE / RTE / RR under the loose, normal and strict criteria; Table 3: RR per
 //! distance bin under the normal criterion).
 //!
@@ -20,7 +21,7 @@
 //!    the FPFH normal settings when the method has none);
 //! 5. RRE / RTE against the ground truth and the verdict under each named criterion.
 //!
-//! **Density variation** (paper §4.4, "Impact of Density Variation", Table 5):
+//! **Density variation** (paper §5, "Impact of Density Variation", Table 5):
 //! [`EvalConfig::source_keep_fraction`] keeps a seeded random fraction of every source scan's
 //! raw points before step 1, so one cloud of each pair is sparser than the other.
 //!
@@ -35,7 +36,7 @@
 //! descriptors fail, or for which RANSAC finds no hypothesis passing the checkers is a
 //! [`PairRecord`] with that [`PairStatus`], no estimate and infinite errors: it counts in
 //! every denominator as a failure. (The reference testers skip such pairs, which inflates
-//! recall: method-spec §5.15 quirk 12.)
+//! recall: quirk 12 of docs/REFERENCES.md.)
 //!
 //! The driver [`evaluate`] reads pairs through a [`PairSource`] (the caller opens datasets or
 //! simulations) and reports each record to an [`EvalObserver`] (progress); it prints nothing
@@ -228,7 +229,7 @@ impl EvalMethod {
 }
 
 /// Settings of an evaluation. `Default` is the reference protocol of FCGF_APR `test_apr.py`
-/// (method-spec §5.13) without ICP, over the paper's distance bins.
+/// (docs/REFERENCES.md, the evaluation row) without ICP, over the paper's distance bins.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvalConfig {
