@@ -2,16 +2,55 @@
 //! any feature space, two global estimators (RANSAC and a correspondence graph), ICP, and the
 //! metrics of the APR evaluation.
 //!
-//! ```no_run
+//! ```
 //! use apr_cloud::io::read_kitti_bin;
 //! use apr_register::{FpfhRegistrationConfig, SuccessCriterion, pose_error, register_fpfh};
-//!
-//! let source = read_kitti_bin("000010.bin".as_ref())?;
-//! let target = read_kitti_bin("000000.bin".as_ref())?;
+//! # use apr_cloud::{PointCloud, Pose, io::write_kitti_bin};
+//! # use rand::{RngExt, SeedableRng};
+//! #
+//! # // Two scans of a synthetic street (ground, recessed house fronts, boxes), every other point
+//! # // each; the source seen from 2 m further along and turned by 0.2 rad. Written as KITTI
+//! # // `.bin` files to a temporary folder.
+//! # let dir = std::env::temp_dir().join(format!("apr-register-doctest-{}", std::process::id()));
+//! # std::fs::create_dir_all(&dir)?;
+//! # let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+//! # let mut world: Vec<[f32; 3]> = Vec::new();
+//! # let mut patch = |o: [f32; 3], a: [f32; 3], b: [f32; 3]| {
+//! #     let c = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+//! #     let area = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt();
+//! #     for _ in 0..(area * 16.0) as usize {
+//! #         let (u, v): (f32, f32) = (rng.random_range(0.0..1.0), rng.random_range(0.0..1.0));
+//! #         world.push(std::array::from_fn(|k| o[k] + u * a[k] + v * b[k]));
+//! #     }
+//! # };
+//! # patch([-20.0, -8.0, -1.7], [40.0, 0.0, 0.4], [0.0, 16.0, 0.0]);
+//! # for k in 0..8 {
+//! #     let (x, d) = (-20.0 + 5.0 * k as f32, [0.0, 0.8, 0.3, 1.5, 0.0, 0.6, 1.1, 0.2][k]);
+//! #     patch([x, 8.0 + d, -1.7], [5.0, 0.0, 0.0], [0.0, 0.0, 6.0]);
+//! #     patch([x, -8.0 - 0.7 * d, -1.7], [5.0, 0.0, 0.0], [0.0, 0.0, 6.0]);
+//! # }
+//! # let boxes = [(-12.0, 3.0, 1.0, 1.5), (-4.0, -4.0, 2.0, 1.0), (5.0, 2.0, 0.8, 1.8), (13.0, -3.0, 1.5, 1.2)];
+//! # for (cx, cy, w, h) in boxes {
+//! #     patch([cx - w, cy - w, -1.7], [2.0 * w, 0.0, 0.0], [0.0, 0.0, h]);
+//! #     patch([cx - w, cy + w, -1.7], [2.0 * w, 0.0, 0.0], [0.0, 0.0, h]);
+//! #     patch([cx - w, cy - w, -1.7], [0.0, 2.0 * w, 0.0], [0.0, 0.0, h]);
+//! #     patch([cx + w, cy - w, -1.7], [0.0, 2.0 * w, 0.0], [0.0, 0.0, h]);
+//! #     patch([cx - w, cy - w, h - 1.7], [2.0 * w, 0.0, 0.0], [0.0, 2.0 * w, 0.0]);
+//! # }
+//! # let truth = Pose::new([2.0, 0.3, 0.0].into(), [0.0, 0.0, 0.2].into());
+//! # let mut source: Vec<[f32; 3]> = world.iter().step_by(2).copied().collect();
+//! # apr_cloud::transform_points(&mut source, &truth.inverse());
+//! # let target: Vec<[f32; 3]> = world.iter().skip(1).step_by(2).copied().collect();
+//! # write_kitti_bin(&dir.join("000010.bin"), &PointCloud::new(source))?;
+//! # write_kitti_bin(&dir.join("000000.bin"), &PointCloud::new(target))?;
+//! let source = read_kitti_bin(&dir.join("000010.bin"))?;
+//! let target = read_kitti_bin(&dir.join("000000.bin"))?;
 //! let out = register_fpfh(&source, &target, &FpfhRegistrationConfig::default())?;
 //! println!("{}\n{}", out.registration.target_from_source.to_homogeneous(), out.registration);
-//! # let truth = apr_cloud::Pose::identity();
+//! // `truth`: the pair's ground-truth `target_from_source` (from the dataset's poses).
 //! let ok = SuccessCriterion::STRICT.accepts(&pose_error(&out.registration.target_from_source, &truth));
+//! assert!(ok);
+//! # std::fs::remove_dir_all(&dir)?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!
