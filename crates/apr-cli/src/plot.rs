@@ -245,6 +245,9 @@ pub struct LineChart {
     pub y_ticks: Vec<f64>,
     /// Decimals of the y tick labels.
     pub y_decimals: usize,
+    /// Draw the legend right of the plot (the plot narrower) instead of inside its top right
+    /// corner, where lines near the top would pass under it.
+    pub legend_outside: bool,
     /// The lines.
     pub series: Vec<Series>,
 }
@@ -265,6 +268,13 @@ impl LineChart {
             .map(|(_, t)| t.lines().count().max(1) as i64)
             .max()
             .unwrap_or(1);
+        let legend_w = self
+            .series
+            .iter()
+            .map(|s2| Canvas::text_width(&s2.name, s))
+            .max()
+            .unwrap_or(0)
+            + 40;
         let (left, right, top, bottom) = (
             16 + th
                 + 16
@@ -276,7 +286,11 @@ impl LineChart {
                     .unwrap_or(0)
                     .max(Canvas::text_width("100", s))
                 + 10,
-            24,
+            if self.legend_outside {
+                legend_w + 36
+            } else {
+                24
+            },
             20 + th + 16,
             16 + th + 12 + tick_lines * (th + 6) - 6 + 14,
         );
@@ -353,15 +367,13 @@ impl LineChart {
                 }
             }
         }
-        // Legend, top right inside the plot.
-        let lw = self
-            .series
-            .iter()
-            .map(|s2| Canvas::text_width(&s2.name, s))
-            .max()
-            .unwrap_or(0)
-            + 40;
-        let lx = x1 - lw - 12;
+        // Legend, top right inside the plot, or right of it.
+        let lw = legend_w;
+        let lx = if self.legend_outside {
+            x1 + 24
+        } else {
+            x1 - lw - 12
+        };
         let mut ly = y1 + 10;
         cv.fill_rect(
             lx - 8,
@@ -438,6 +450,7 @@ mod tests {
             x_ticks: vec![(7.5, "[5, 10]".into()), (45.0, "[40, 50]".into())],
             y_ticks: vec![0.0, 50.0, 100.0],
             y_decimals: 0,
+            legend_outside: false,
             series: vec![
                 Series {
                     name: "A".into(),
@@ -481,6 +494,7 @@ mod tests {
             x_ticks: vec![(1.0, "1".into())],
             y_ticks: vec![0.0, 0.5, 1.0],
             y_decimals: 1,
+            legend_outside: true,
             series: vec![series(intervals)],
         };
         let green = |c: &Canvas| c.rgb.chunks(3).filter(|p| *p == [0, 150, 0]).count();

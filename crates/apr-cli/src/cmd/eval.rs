@@ -484,6 +484,7 @@ pub fn rr_chart(report: &EvalReport) -> LineChart {
             .collect(),
         y_ticks: vec![0.0, 20.0, 40.0, 60.0, 80.0, 100.0],
         y_decimals: 0,
+        legend_outside: false,
         series: report
             .methods
             .iter()

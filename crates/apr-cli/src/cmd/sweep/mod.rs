@@ -770,7 +770,7 @@ fn write_report(
                 Some(a) => format!("{}_{a}.png", m.stem()),
                 None => format!("{}.png", m.stem()),
             };
-            let png = chart.render(1000, 560).encode_png()?;
+            let png = chart.render(1200, 560).encode_png()?;
             apr_cloud::io::write_atomic(&sweep.join(&file), &png)?;
             charts.push(file);
         }

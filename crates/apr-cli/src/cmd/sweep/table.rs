@@ -477,7 +477,7 @@ pub fn charts(
                 title,
                 x_label: match measure {
                     Measure::Rr => {
-                        "point (n = pairs; whiskers: 95 % Wilson interval, or ±1 std over seeds)"
+                        "point (n = pairs; whiskers: 95 % Wilson interval, or 1 std over seeds)"
                             .to_string()
                     }
                     _ => "point".to_string(),
@@ -505,6 +505,7 @@ pub fn charts(
                     .collect(),
                 y_ticks,
                 y_decimals: decimals,
+                legend_outside: true,
                 series,
             },
         ));
