@@ -22,7 +22,6 @@
 //! [`Checkpoint::load_vars`] and [`Checkpoint::optimiser_state`].
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use apr_backbone::FcgfConfig;
@@ -119,74 +118,8 @@ impl Kind {
     }
 }
 
-/// Writes a file atomically: `write` fills a temporary file next to `path`, which is then
-/// synced, renamed onto `path`, and the folder synced. If `write` (or anything after it)
-/// fails, `path` keeps its previous content and the temporary file is removed.
-pub fn write_atomic_with(
-    path: &Path,
-    write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
-) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::io(path, std::io::Error::other("no file name")))?;
-    let tmp = dir.join(temporary_name(&name.to_string_lossy()));
-    let result = (|| {
-        let mut file = std::fs::File::create(&tmp)?;
-        {
-            let mut buffered = std::io::BufWriter::new(&mut file);
-            write(&mut buffered)?;
-            buffered.flush()?;
-        }
-        file.sync_all()?;
-        drop(file);
-        std::fs::rename(&tmp, path)?;
-        // Make the rename itself durable.
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(|e| Error::io(path, e))
-}
-
-/// The temporary file [`write_atomic_with`] writes `name` through: `.<name>.tmp<pid>`.
-fn temporary_name(name: &str) -> String {
-    format!(".{name}.tmp{}", std::process::id())
-}
-
-/// Whether `file_name` is a temporary of [`write_atomic_with`] (of any process).
-fn is_temporary_name(file_name: &str) -> bool {
-    file_name.starts_with('.')
-        && file_name
-            .rsplit_once(".tmp")
-            .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
-}
-
-/// Removes the temporaries that saves interrupted by a kill left in `dir` (a kill between
-/// creating and renaming one leaves it behind); returns the paths removed. Call it when no
-/// other process writes into `dir`.
-pub fn remove_stale_temporaries(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut removed = Vec::new();
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(removed),
-        Err(e) => return Err(Error::io(dir, e)),
-    };
-    for e in entries.flatten() {
-        if is_temporary_name(&e.file_name().to_string_lossy()) {
-            std::fs::remove_file(e.path()).map_err(|err| Error::io(e.path(), err))?;
-            removed.push(e.path());
-        }
-    }
-    Ok(removed)
-}
+/// The workspace's atomic writer (`apr_cloud::io`): checkpoints are written through it.
+pub use apr_cloud::io::{is_temporary_name, remove_stale_temporaries, write_atomic_with};
 
 fn tensor_bytes(t: &Tensor) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
     let shape = t.dims().to_vec();
@@ -528,7 +461,10 @@ mod tests {
 
     #[test]
     fn stale_temporaries_are_recognised_and_removed() {
-        assert!(is_temporary_name(&temporary_name("last.safetensors")));
+        assert!(is_temporary_name(&format!(
+            ".last.safetensors.tmp{}",
+            std::process::id()
+        )));
         assert!(is_temporary_name(".last.safetensors.tmp123"));
         for keep in [
             "last.safetensors",

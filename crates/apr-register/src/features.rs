@@ -476,10 +476,7 @@ fn fpfh_from_lists(
             }
         });
     let mut fpfh = vec![0f32; n * FPFH_DIM];
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
+    let avx2 = crate::cpu::avx2();
     fpfh.par_chunks_mut(FPFH_DIM * ROWS)
         .enumerate()
         .for_each(|(c, rows)| {

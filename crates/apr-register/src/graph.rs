@@ -366,14 +366,7 @@ fn compatible_lengths(a: f32, b: f32, tau2: f32) -> bool {
 /// Whether the AVX2 + POPCNT kernels may run (the same results as the portable ones: no
 /// fused operations, exact square roots).
 fn avx2_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    crate::cpu::avx2_popcnt()
 }
 
 /// The leading eigenvector of a symmetric non-negative matrix given as a row function, by
@@ -443,10 +436,7 @@ impl<'a> Scorer<'a> {
                 })
                 .collect()
         };
-        #[cfg(target_arch = "x86_64")]
-        let avx2 = std::arch::is_x86_feature_detected!("avx2");
-        #[cfg(not(target_arch = "x86_64"))]
-        let avx2 = false;
+        let avx2 = crate::cpu::avx2();
         Scorer {
             src,
             tgt,

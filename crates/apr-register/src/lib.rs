@@ -79,6 +79,7 @@
 //! `deny_unknown_fields` whose `Default` is the reference's values, each field documented with
 //! its unit and source.
 
+mod cpu;
 mod error;
 mod estimator;
 mod features;

@@ -769,15 +769,11 @@ enum Isa {
 }
 
 fn detect_isa() -> Isa {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return Isa::Avx512;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return Isa::Avx2;
-        }
+    if crate::cpu::avx512f() {
+        return Isa::Avx512;
+    }
+    if crate::cpu::avx2_fma() {
+        return Isa::Avx2;
     }
     Isa::Portable
 }
@@ -986,16 +982,11 @@ mod tests {
 
     fn isas() -> Vec<Isa> {
         let mut isas = vec![Isa::Portable];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                isas.push(Isa::Avx2);
-            }
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                isas.push(Isa::Avx512);
-            }
+        if crate::cpu::avx2_fma() {
+            isas.push(Isa::Avx2);
+        }
+        if crate::cpu::avx512f() {
+            isas.push(Isa::Avx512);
         }
         isas
     }

@@ -553,10 +553,7 @@ pub fn ransac_from_correspondences(
         RansacCriteria::MaxValidation { .. } => Some(KdTree::new(target)?),
         RansacCriteria::Confidence { .. } => None,
     };
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
+    let avx2 = crate::cpu::avx2();
     let ctx = Ctx {
         source,
         target,

@@ -2,7 +2,6 @@
 //! as tensor names (the names are the module paths, e.g. `block1.conv1.kernel`,
 //! `norm1.bn.running_var`, which are also the keys of the PyTorch `state_dict` of FCGF).
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor, Var};
@@ -39,21 +38,22 @@ pub fn num_trainable_parameters(varmap: &VarMap) -> usize {
         .sum()
 }
 
-/// Writes every variable of `varmap` to a safetensors file (atomically: a temporary file
-/// renamed into place).
+/// Writes every variable of `varmap` to a safetensors file, atomically and durably through
+/// the workspace's one writer (`apr_cloud::io::write_atomic_with`: temporary file, `fsync`,
+/// rename, folder sync).
 pub fn save(varmap: &VarMap, path: &Path) -> Result<()> {
-    let tensors: HashMap<String, Tensor> = named_vars(varmap)
+    let tensors: Vec<(String, Tensor)> = named_vars(varmap)
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
         .collect();
-    let tmp = path.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(&tensors, &tmp).map_err(|e| Error::Safetensors {
-        path: tmp.clone(),
-        message: e.to_string(),
-    })?;
-    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None)
+        .map_err(|e| Error::Safetensors {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    apr_cloud::io::write_atomic(path, &bytes).map_err(|e| Error::Io {
         path: path.to_path_buf(),
-        source,
+        source: std::io::Error::other(e.to_string()),
     })
 }
 

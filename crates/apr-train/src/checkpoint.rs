@@ -38,7 +38,7 @@ pub fn save_training(
     state: &TrainingState,
 ) -> Result<()> {
     let bytes = training_bytes(config, model, optimiser, state)?;
-    write_atomic_with(path, |w| w.write_all(&bytes))
+    Ok(write_atomic_with(path, |w| w.write_all(&bytes))?)
 }
 
 /// Saves the encoder's weights only (with the config, for feature extraction), atomically.
@@ -50,5 +50,5 @@ pub fn save_encoder(path: &Path, config: &ExperimentConfig, model: &Model) -> Re
         .map(|(n, v)| (format!("model.{n}"), v.as_tensor().clone()))
         .collect();
     let bytes = encode(&tensors, metadata(Kind::Weights, config, None)?)?;
-    write_atomic_with(path, |w| w.write_all(&bytes))
+    Ok(write_atomic_with(path, |w| w.write_all(&bytes))?)
 }

@@ -321,9 +321,21 @@ pub fn write(path: &Path, cloud: &PointCloud) -> Result<()> {
     write_atomic(path, &encode(format, cloud))
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so a
-/// crash never leaves a half-written file under the final name.
+/// Writes `bytes` to `path` atomically ([`write_atomic_with`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic_with(path, |w| w.write_all(bytes))
+}
+
+/// The one atomic file writer of the workspace (every file the project writes goes through
+/// it): `write` fills a temporary file `.<name>.tmp<pid>` next to `path`, which is flushed and
+/// synced to disk (`fsync`), renamed onto `path`, and the folder synced, so a crash at any point
+/// leaves the old file or the new one under the final name, never a torn one. If `write` (or
+/// anything after it) fails, `path` keeps its previous content and the temporary file is
+/// removed.
+pub fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
+) -> Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -331,21 +343,59 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let name = path
         .file_name()
         .ok_or_else(|| Error::io(path, std::io::Error::other("no file name")))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
+    let tmp = dir.join(temporary_name(&name.to_string_lossy()));
     let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
+        let mut file = std::fs::File::create(&tmp)?;
+        {
+            let mut buffered = std::io::BufWriter::new(&mut file);
+            write(&mut buffered)?;
+            buffered.flush()?;
+        }
+        file.sync_all()?;
+        drop(file);
+        std::fs::rename(&tmp, path)?;
+        // Make the rename itself durable.
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
     })();
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result.map_err(|e| Error::io(path, e))
+}
+
+/// The temporary file [`write_atomic_with`] writes `name` through: `.<name>.tmp<pid>`.
+fn temporary_name(name: &str) -> String {
+    format!(".{name}.tmp{}", std::process::id())
+}
+
+/// Whether `file_name` is a temporary of [`write_atomic_with`] (of any process).
+pub fn is_temporary_name(file_name: &str) -> bool {
+    file_name.starts_with('.')
+        && file_name
+            .rsplit_once(".tmp")
+            .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// Removes the temporaries that writes interrupted by a kill left in `dir` (a kill between
+/// creating and renaming one leaves it behind); returns the paths removed. Call it when no
+/// other process writes into `dir`.
+pub fn remove_stale_temporaries(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
+    let mut removed = Vec::new();
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(removed),
+        Err(e) => return Err(Error::io(dir, e)),
+    };
+    for e in entries.flatten() {
+        if is_temporary_name(&e.file_name().to_string_lossy()) {
+            std::fs::remove_file(e.path()).map_err(|err| Error::io(e.path(), err))?;
+            removed.push(e.path());
+        }
+    }
+    Ok(removed)
 }
 
 #[cfg(test)]
