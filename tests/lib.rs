@@ -23,20 +23,7 @@ pub fn fixture_pair() -> (PointCloud, PointCloud, Pose) {
         apr_cloud::io::read_kitti_bin(&dir.join(name))
             .unwrap_or_else(|e| panic!("the committed fixture {name}: {e}"))
     };
-    let text = std::fs::read_to_string(dir.join("gt.txt")).expect("the committed fixture gt.txt");
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|t| t.parse().expect("a number in gt.txt"))
-        .collect();
-    assert_eq!(v.len(), 16, "gt.txt holds a 4 × 4 matrix");
-    let rows = [
-        [v[0], v[1], v[2], v[3]],
-        [v[4], v[5], v[6], v[7]],
-        [v[8], v[9], v[10], v[11]],
-    ];
-    (
-        read("source.bin"),
-        read("target.bin"),
-        apr_cloud::pose_from_rows(&rows),
-    )
+    let truth = apr_cloud::io::read_pose_matrix(&dir.join("gt.txt"))
+        .unwrap_or_else(|e| panic!("the committed fixture gt.txt: {e}"));
+    (read("source.bin"), read("target.bin"), truth)
 }

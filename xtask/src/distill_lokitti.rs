@@ -16,19 +16,6 @@ use apr_data::{
 };
 use indicatif::{ProgressBar, ProgressStyle};
 
-/// Overlap directions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Direction {
-    /// max of both directional ratios (FCGF `compute_overlap_ratio`, the default).
-    Max,
-    /// min of both.
-    Min,
-    /// their mean.
-    Mean,
-    /// source → target only (Predator `get_overlap_ratio`).
-    SourceToTarget,
-}
-
 /// Arguments of `cargo xtask distill-lokitti`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -59,9 +46,10 @@ pub struct Args {
     /// Overlap radius (m).
     #[arg(long, default_value_t = 0.3)]
     overlap_radius: f32,
-    /// Overlap direction.
-    #[arg(long, value_enum, default_value_t = Direction::Max)]
-    overlap_direction: Direction,
+    /// Overlap direction: `max` (FCGF's `compute_overlap_ratio`), `min`, `mean`,
+    /// `source-to-target` (Predator's `get_overlap_ratio`) or `target-to-source`.
+    #[arg(long, default_value = "max")]
+    overlap_direction: OverlapDirection,
     /// Output CSV.
     #[arg(long, default_value = "lokitti.csv")]
     out: PathBuf,
@@ -84,12 +72,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     config.max_overlap = args.max_overlap;
     config.overlap.voxel_size = args.overlap_voxel;
     config.overlap.radius = args.overlap_radius;
-    config.overlap.direction = match args.overlap_direction {
-        Direction::Max => OverlapDirection::Max,
-        Direction::Min => OverlapDirection::Min,
-        Direction::Mean => OverlapDirection::Mean,
-        Direction::SourceToTarget => OverlapDirection::SourceToTarget,
-    };
+    config.overlap.direction = args.overlap_direction;
     let dataset = Dataset::kitti(&args.kitti_root, SequenceOptions::default());
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template(

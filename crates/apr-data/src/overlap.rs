@@ -54,6 +54,52 @@ pub enum OverlapDirection {
     TargetToSource,
 }
 
+impl OverlapDirection {
+    /// Every direction, in the order of the variants.
+    pub const ALL: [OverlapDirection; 5] = [
+        OverlapDirection::Max,
+        OverlapDirection::Min,
+        OverlapDirection::Mean,
+        OverlapDirection::SourceToTarget,
+        OverlapDirection::TargetToSource,
+    ];
+
+    /// The name on command lines: `max`, `min`, `mean`, `source-to-target`,
+    /// `target-to-source`.
+    pub fn name(self) -> &'static str {
+        match self {
+            OverlapDirection::Max => "max",
+            OverlapDirection::Min => "min",
+            OverlapDirection::Mean => "mean",
+            OverlapDirection::SourceToTarget => "source-to-target",
+            OverlapDirection::TargetToSource => "target-to-source",
+        }
+    }
+}
+
+impl std::fmt::Display for OverlapDirection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for OverlapDirection {
+    type Err = String;
+
+    /// Parses [`OverlapDirection::name`]; anything else is an error listing the names.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        OverlapDirection::ALL
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| {
+                format!(
+                    "`{s}`: expected one of {}",
+                    OverlapDirection::ALL.map(|d| d.name()).join(", ")
+                )
+            })
+    }
+}
+
 /// How scans are thinned before the ratio is counted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -336,6 +382,18 @@ pub fn sequence_overlaps(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn directions_round_trip_their_names() {
+        for d in OverlapDirection::ALL {
+            assert_eq!(d.name().parse::<OverlapDirection>(), Ok(d));
+        }
+        let e = "both".parse::<OverlapDirection>().unwrap_err();
+        assert!(
+            e.contains("`both`") && e.contains("source-to-target"),
+            "{e}"
+        );
+    }
 
     /// A 20 m × 20 m floor sampled every 0.1 m, centred `shift_x` m behind the sensor.
     fn floor(shift_x: f32) -> PointCloud {

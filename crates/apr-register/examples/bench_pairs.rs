@@ -18,20 +18,7 @@ use apr_register::{
 };
 
 fn read_matrix(path: &Path) -> Result<Pose, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let v: Vec<f64> = text
-        .split_whitespace()
-        .map(|s| {
-            s.parse::<f64>()
-                .map_err(|e| format!("{}: {e}", path.display()))
-        })
-        .collect::<Result<_, _>>()?;
-    if v.len() < 12 {
-        return Err(format!("{}: not a 4x4 matrix", path.display()));
-    }
-    Ok(apr_cloud::pose_from_rows(&std::array::from_fn(|r| {
-        std::array::from_fn(|c| v[4 * r + c])
-    })))
+    apr_cloud::io::read_pose_matrix(path).map_err(|e| e.to_string())
 }
 
 fn numbers(line: &str) -> Vec<f64> {

@@ -54,9 +54,8 @@ use apr_model::eval::{EvalConfig, EvalMethod, EvalReport, NamedCriterion};
 use apr_sim::{SimConfig, Simulation, sequence_seed};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::eval::{
-    DatasetSource, Progress, load_encoder, print_tables, set_threads, write_outputs,
-};
+use super::eval::{load_encoder, set_threads};
+use super::output::{DatasetSource, Progress, print_tables, write_outputs};
 
 /// Frames of the demo's sequence: as the training data (`apr synth --frames 300`).
 pub const FRAMES: usize = 300;
@@ -371,15 +370,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "ransac_iterations": iterations,
             "estimators": ESTIMATORS.iter().map(|k| k.name()).collect::<Vec<_>>(),
     });
-    let log_path = args.out.join(super::eval::RECORDS_LOG);
+    let log_path = args.out.join(super::output::RECORDS_LOG);
     let done = if args.resume && log_path.is_file() {
-        super::eval::read_log(&log_path, &settings)?
+        super::output::read_log(&log_path, &settings)?
     } else {
         // A report of an earlier demo must not sit beside this one's pairs if this one stops.
-        super::eval::remove_outputs(&args.out)?;
+        super::output::remove_outputs(&args.out)?;
         Default::default()
     };
-    let mut log = super::eval::RecordLog::open(&log_path, &settings, &done)?;
+    let mut log = super::output::RecordLog::open(&log_path, &settings, &done)?;
     let pairs_csv = args.out.join("pairs.csv");
     list.write(&pairs_csv)
         .with_context(|| format!("writing {}", pairs_csv.display()))?;
@@ -410,7 +409,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let mut progress = Progress::new("evaluate");
     let report = {
-        let mut observer = super::eval::Logged {
+        let mut observer = super::output::Logged {
             progress: &mut progress,
             log: &mut log,
             reused: done.len(),

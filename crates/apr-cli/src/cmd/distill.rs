@@ -38,19 +38,6 @@ pub enum Poses {
     OdometryFcgfCalib,
 }
 
-/// Overlap directions (see `apr_data::OverlapDirection`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Direction {
-    /// max of both directional ratios (FCGF `compute_overlap_ratio`).
-    Max,
-    /// min of both.
-    Min,
-    /// their mean.
-    Mean,
-    /// source → target only.
-    SourceToTarget,
-}
-
 /// Arguments of `apr distill`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -112,9 +99,10 @@ pub struct Args {
     /// Overlap radius in metres.
     #[arg(long, default_value_t = 0.3)]
     overlap_radius: f32,
-    /// Overlap direction.
-    #[arg(long, value_enum, default_value_t = Direction::Max)]
-    overlap_direction: Direction,
+    /// Overlap direction: `max` (FCGF's `compute_overlap_ratio`), `min`, `mean`,
+    /// `source-to-target` (Predator's `get_overlap_ratio`) or `target-to-source`.
+    #[arg(long, default_value = "max")]
+    overlap_direction: OverlapDirection,
     /// Keep every N-th distilled pair (the reference's nuScenes training list: 3).
     #[arg(long)]
     every: Option<usize>,
@@ -212,12 +200,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let overlap = OverlapConfig {
             voxel_size: args.overlap_voxel,
             radius: args.overlap_radius,
-            direction: match args.overlap_direction {
-                Direction::Max => OverlapDirection::Max,
-                Direction::Min => OverlapDirection::Min,
-                Direction::Mean => OverlapDirection::Mean,
-                Direction::SourceToTarget => OverlapDirection::SourceToTarget,
-            },
+            direction: args.overlap_direction,
             ..Default::default()
         };
         let mut kept = Vec::new();

@@ -9,6 +9,7 @@ pub mod distill;
 pub mod eval;
 pub mod features;
 pub mod info;
+pub mod output;
 pub mod register;
 pub mod sweep;
 pub mod synth;

@@ -23,7 +23,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use apr_cloud::Pose;
 use apr_register::{
     Estimator, EstimatorKind, FpfhRegistrationConfig, GraphConfig, Registration, SuccessCriterion,
@@ -146,30 +146,9 @@ fn truth_from_poses(args: &Args, poses_path: &Path) -> anyhow::Result<Pose> {
     Ok(get(j)?.inverse() * get(i)?)
 }
 
-/// Reads a 4×4 or 3×4 row-major text matrix (whitespace or commas between numbers).
+/// Reads a 4×4 or 3×4 row-major text matrix (`apr_cloud::io::read_pose_matrix`).
 pub fn read_matrix(path: &Path) -> anyhow::Result<Pose> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let values: Vec<f64> = text
-        .split(|c: char| c.is_whitespace() || c == ',')
-        .filter(|s| !s.is_empty())
-        .map(|s| {
-            s.parse::<f64>()
-                .with_context(|| format!("{}: `{s}` is not a number", path.display()))
-        })
-        .collect::<anyhow::Result<_>>()?;
-    if values.len() != 16 && values.len() != 12 {
-        bail!(
-            "{}: expected a 4x4 or 3x4 matrix (16 or 12 numbers), found {} numbers",
-            path.display(),
-            values.len()
-        );
-    }
-    if values.iter().any(|v| !v.is_finite()) {
-        bail!("{}: the matrix has a non-finite entry", path.display());
-    }
-    let rows: [[f64; 4]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| values[4 * r + c]));
-    Ok(apr_cloud::pose_from_rows(&rows))
+    Ok(apr_cloud::io::read_pose_matrix(path)?)
 }
 
 /// The configuration for a voxel size: the baseline's radii and thresholds scaled from 0.3 m

@@ -321,6 +321,37 @@ pub fn write(path: &Path, cloud: &PointCloud) -> Result<()> {
     write_atomic(path, &encode(format, cloud))
 }
 
+/// Reads a rigid transform written as a 4×4 or 3×4 row-major text matrix (numbers separated
+/// by whitespace or commas; the `gt.txt` of a pair, a `target_from_source` of `apr register
+/// --out-pose`). The rotation part is used as written; non-finite entries and other counts are
+/// errors naming the file.
+pub fn read_pose_matrix(path: &Path) -> Result<crate::Pose> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let bad = |reason: String| Error::BadBody {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let values: Vec<f64> = text
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<f64>()
+                .map_err(|_| bad(format!("`{s}` is not a number")))
+        })
+        .collect::<Result<_>>()?;
+    if values.len() != 16 && values.len() != 12 {
+        return Err(bad(format!(
+            "expected a 4x4 or 3x4 matrix (16 or 12 numbers), found {} numbers",
+            values.len()
+        )));
+    }
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(bad("the matrix has a non-finite entry".to_string()));
+    }
+    let rows: [[f64; 4]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| values[4 * r + c]));
+    Ok(crate::pose_from_rows(&rows))
+}
+
 /// Writes `bytes` to `path` atomically ([`write_atomic_with`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic_with(path, |w| w.write_all(bytes))
@@ -401,6 +432,31 @@ pub fn remove_stale_temporaries(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pose_matrices_read_in_every_written_form_and_name_the_file_when_bad() {
+        let dir = std::env::temp_dir().join(format!("apr-pose-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("gt.txt");
+        for text in [
+            "1 0 0 2\n0 1 0 3\n0 0 1 4\n0 0 0 1\n",
+            "1,0,0,2, 0,1,0,3, 0,0,1,4",
+        ] {
+            std::fs::write(&p, text).unwrap();
+            let t = read_pose_matrix(&p).unwrap().translation.vector;
+            assert_eq!([t.x, t.y, t.z], [2.0, 3.0, 4.0]);
+        }
+        for (text, needle) in [
+            ("1 0 0 2\n0 1 0 3\n", "found 8 numbers"),
+            ("1 0 0 x\n0 1 0 3\n0 0 1 4\n", "`x` is not a number"),
+            ("1 0 0 inf\n0 1 0 3\n0 0 1 4\n", "non-finite"),
+        ] {
+            std::fs::write(&p, text).unwrap();
+            let e = read_pose_matrix(&p).unwrap_err().to_string();
+            assert!(e.contains("gt.txt") && e.contains(needle), "{e}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn format_from_extension() {

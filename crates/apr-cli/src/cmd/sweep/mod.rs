@@ -521,7 +521,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if same && recorded.as_ref().is_some_and(|(_, d)| *d) && out.join("report.json").is_file() {
             return Ok(());
         }
-        let resume = same && out.join(super::eval::RECORDS_LOG).is_file();
+        let resume = same && out.join(super::output::RECORDS_LOG).is_file();
         let mark = |done: bool| -> anyhow::Result<()> {
             let v = serde_json::json!({ "args": a, "done": done });
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
