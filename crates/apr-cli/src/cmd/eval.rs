@@ -59,7 +59,7 @@ use super::output::{
 };
 
 /// Arguments of `apr eval`.
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
     /// A training run (its folder, or its name under `--runs-dir`); repeatable.
     #[arg(long)]
@@ -479,6 +479,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "ransac_iterations": args.ransac_iterations,
         "estimators": args.estimator.iter().map(|k| k.name()).collect::<Vec<_>>(),
         "heading": args.heading_search.map(|n| (n, args.heading_probe_iterations, args.heading_probe_points, args.heading_finalists, format!("{:?}", args.heading_probe))),
+        // Every option as parsed, less those that do not change a record (where the outputs
+        // go, threads, the summary's format, exports, --resume itself): a flag added later is
+        // covered without being listed here.
+        "options": options_fingerprint(&args),
     });
     let log_path = out.join(RECORDS_LOG);
     let done = if args.resume {
@@ -627,6 +631,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     nothing_evaluated(&report, &written.results_csv)
 }
 
+/// The fingerprint of `args` that `--resume` compares (see the settings line).
+fn options_fingerprint(args: &Args) -> String {
+    let mut a = args.clone();
+    a.resume = false;
+    a.out = None;
+    a.threads = None;
+    a.json = false;
+    a.export_pairs = None;
+    format!("{a:?}")
+}
+
 /// An error when no pair of the list could be loaded (a wrong `--dataset`, frames out of
 /// range, missing sequences): the tables of such a run are all failures and mean nothing. The
 /// reasons are summarised, most frequent first; every pair's is in `results.csv`.
@@ -664,6 +679,38 @@ fn nothing_evaluated(report: &EvalReport, results_csv: &Path) -> anyhow::Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_resume_fingerprint_covers_every_option_that_changes_a_record() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: Args,
+        }
+        let parse = |extra: &[&str]| {
+            let mut v = vec!["eval", "--pairs", "p.csv", "--dataset", "d"];
+            v.extend_from_slice(extra);
+            options_fingerprint(&Cli::parse_from(v).args)
+        };
+        let base = parse(&[]);
+        // Where outputs go and how the summary prints do not matter...
+        assert_eq!(
+            parse(&["--out", "x", "--threads", "2", "--json", "--resume"]),
+            base
+        );
+        // ...every option that changes a record does, including ones the settings line does
+        // not list by name.
+        for extra in [
+            &["--seed", "1"][..],
+            &["--downsample-source", "0.5"],
+            &["--heading-probe-points", "10"],
+            &["--max-pairs", "3"],
+            &["--icp"],
+        ] {
+            assert_ne!(parse(extra), base, "{extra:?}");
+        }
+    }
 
     #[test]
     fn ranges_and_slugs() {
