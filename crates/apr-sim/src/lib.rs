@@ -82,6 +82,7 @@ mod label;
 mod noise;
 mod objects;
 pub mod output;
+mod scene;
 mod sectors;
 mod sensor;
 mod shape;
@@ -99,6 +100,7 @@ pub use config::{
 };
 pub use error::{Error, Result};
 pub use label::{Class, pack_label, unpack_label};
+pub use scene::Hit;
 pub use sensor::{Scan, Sensor, direction};
 pub use sim::{Simulation, sequence_seed};
-pub use world::{Hit, World};
+pub use world::World;

@@ -33,7 +33,8 @@ use apr_cloud::{PointCloud, Pose};
 use crate::config::SensorConfig;
 use crate::label::pack_label;
 use crate::noise::{RayNoise, box_muller, ray_uniforms};
-use crate::world::{DynamicScene, Panes, World};
+use crate::scene::{DynamicScene, Panes};
+use crate::world::World;
 
 /// One simulated frame.
 #[derive(Debug, Clone)]

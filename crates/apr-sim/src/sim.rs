@@ -9,10 +9,11 @@ use crate::config::{SimConfig, TrajectoryConfig};
 use crate::label::Class;
 use crate::noise::derive_seed;
 use crate::objects::CarBody;
+use crate::scene::DynamicScene;
 use crate::sensor::{Scan, Sensor};
 use crate::shape::Primitive;
 use crate::trajectory::Trajectory;
-use crate::world::{DynamicScene, World};
+use crate::world::World;
 use crate::{Error, Result};
 
 /// The seed of sequence `index` of a dataset seeded with `seed`: what `apr synth --seed S`
