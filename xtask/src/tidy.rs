@@ -20,6 +20,7 @@ pub const ALLOWED_EDGES: &[(&str, &str)] = &[
     ("apr-data", "apr-aggregate"),
     ("apr-data", "apr-register"),
     ("apr-sparse", "apr-cloud"),
+    ("apr-backbone", "apr-cloud"),
     ("apr-backbone", "apr-sparse"),
     ("apr-decoder", "apr-cloud"),
     ("apr-decoder", "apr-sparse"),

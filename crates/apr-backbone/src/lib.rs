@@ -1,4 +1,6 @@
-//! The FCGF encoder: the residual sparse U-Net family `ResUNet2` of FCGF (Choy et al., ICCV
+//! The encoders APR trains. [`predator`] holds Predator's KPFCNN (KPConv blocks, overlap
+//! attention, score heads; APR paper §5, Predator+APR). The crate root is the FCGF encoder: the
+//! residual sparse U-Net family `ResUNet2` of FCGF (Choy et al., ICCV
 //! 2019) that APR trains as its encoder (FCGF `model/resunet.py`; APR paper §4, "Key-frame
 //! Feature Extraction"), built on `apr-sparse`.
 //!
@@ -16,6 +18,8 @@
 //! names are FCGF's `state_dict` keys (`conv1.kernel`, `block1.norm2.bn.running_var`,
 //! `final.bias`, …) and kernels use MinkowskiEngine's layout and offset order, so converted FCGF
 //! weights load with `apr_sparse::checkpoint::load`.
+
+pub mod predator;
 
 use apr_sparse::functional::{add_relu, cat, l2_normalize, relu};
 use apr_sparse::{BatchNorm, BatchNormConfig, ConvSpec, SparseConv3d, SparseTensor};
@@ -41,6 +45,12 @@ pub enum Error {
     /// An error of the sparse layers.
     #[error(transparent)]
     Sparse(#[from] apr_sparse::Error),
+    /// An error of a tensor operation.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// An error of the neighbour search.
+    #[error(transparent)]
+    Cloud(#[from] apr_cloud::Error),
 }
 
 /// `Result` with [`Error`].

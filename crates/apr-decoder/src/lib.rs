@@ -14,6 +14,8 @@
 //! * Losses: [`chamfer_distance`] / [`chamfer_distance_to`] (paper Eq. 1), [`offset_l2`]
 //!   (Eq. 2), [`hardest_contrastive`] (FCGF's `L_ML`), combined by
 //!   [`LossConfig::total`] into `L = L_ML + λ1·L_CD + λ2·L_L2` (paper §4.3).
+//! * Predator's losses ([`circle_loss`], [`overlap_loss`], [`matchability_loss`] over the
+//!   class-balanced [`balanced_bce`]; `OverlapPredator` `lib/loss.py`), for the KPConv backbone.
 //! * [`positive_pairs`]: the ground-truth correspondences at 1.5 voxels (0.45 m) that the
 //!   contrastive loss needs (FCGF's `get_matching_indices`), on plain slices.
 //!
@@ -37,6 +39,7 @@
 //! deterministic. Nothing here reads files or prints.
 
 mod chamfer;
+mod circle;
 mod config;
 mod contrastive;
 mod decoder;
@@ -46,6 +49,10 @@ mod mlp;
 mod pairs;
 
 pub use chamfer::{ChamferTarget, chamfer_distance, chamfer_distance_to};
+pub use circle::{
+    BalancedBce, CircleConfig, CircleOutput, balanced_bce, circle_loss, matchability_loss,
+    overlap_loss,
+};
 pub use config::{
     Anchor, Architecture, AsymmetricConfig, DecoderConfig, OffsetMode, PAPER_HIDDEN_SIZES,
     SymmetricConfig,

@@ -38,6 +38,7 @@ pub trait Element:
     + Sync
     + Default
     + std::ops::AddAssign
+    + std::ops::MulAssign
     + std::ops::Add<Output = Self>
     + std::ops::Mul<Output = Self>
     + 'static

@@ -44,6 +44,7 @@ pub mod functional;
 pub mod init;
 pub mod kernel_map;
 pub mod kernels;
+pub mod kpconv;
 pub mod manager;
 pub mod norm;
 pub mod pointwise;

@@ -1,0 +1,348 @@
+//! KPFCNN's blocks (Predator `models/blocks.py`) on `[N, C]` features.
+
+use std::sync::Arc;
+
+use apr_sparse::kpconv::{KpConv, KpGeometry, Neighbors, kernel_points};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::{Error, Result};
+
+/// Slope of KPFCNN's LeakyReLU.
+pub(crate) const LEAKY_SLOPE: f64 = 0.1;
+
+/// Added to the variance by PyTorch's `InstanceNorm` \[1\].
+const NORM_EPS: f64 = 1e-5;
+
+/// `max(x, slope·x)`.
+pub(crate) fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
+    Ok(x.maximum(&x.affine(slope, 0.0)?)?)
+}
+
+/// PyTorch's `InstanceNorm1d(C)` (no affine, no running statistics) on a `[1, C, N]` view of
+/// `[N, C]` features: per channel, over all rows, biased variance.
+///
+/// # Shapes
+/// `[N, C]` → `[N, C]`.
+pub(crate) fn instance_norm(x: &Tensor) -> Result<Tensor> {
+    let mean = x.mean_keepdim(0)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(0)?;
+    Ok(xc.broadcast_div(&var.affine(1.0, NORM_EPS)?.sqrt()?)?)
+}
+
+/// A bias-free linear map stored as PyTorch's `nn.Linear.weight` `[out, in]`, initialised as
+/// PyTorch does (`U(−1/√in, 1/√in)`).
+#[derive(Debug, Clone)]
+pub(crate) struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub(crate) fn new(vb: VarBuilder<'_>, inp: usize, out: usize, bias: bool) -> Result<Linear> {
+        let b = 1.0 / (inp as f64).sqrt();
+        let u = Init::Uniform { lo: -b, up: b };
+        let weight = vb.get_with_hints((out, inp), "weight", u)?;
+        let bias = if bias {
+            Some(vb.get_with_hints(out, "bias", u)?)
+        } else {
+            None
+        };
+        Ok(Linear { weight, bias })
+    }
+
+    /// A linear map whose bias starts at zero (SuperGlue's last MLP layer).
+    pub(crate) fn zero_bias(vb: VarBuilder<'_>, inp: usize, out: usize) -> Result<Linear> {
+        let b = 1.0 / (inp as f64).sqrt();
+        let weight = vb.get_with_hints((out, inp), "weight", Init::Uniform { lo: -b, up: b })?;
+        let bias = Some(vb.get_with_hints(out, "bias", Init::Const(0.0))?);
+        Ok(Linear { weight, bias })
+    }
+
+    /// # Shapes
+    /// `[N, in]` → `[N, out]`.
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.matmul(&self.weight.t()?)?;
+        Ok(match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        })
+    }
+}
+
+/// `UnaryBlock`: linear (no bias) → instance norm → LeakyReLU(0.1) unless `no_relu`;
+/// `LastUnaryBlock` is the linear map alone.
+#[derive(Debug, Clone)]
+pub(crate) struct Unary {
+    linear: Linear,
+    norm: bool,
+    relu: bool,
+}
+
+impl Unary {
+    pub(crate) fn new(vb: VarBuilder<'_>, inp: usize, out: usize, relu: bool) -> Result<Unary> {
+        Ok(Unary {
+            linear: Linear::new(vb.pp("mlp"), inp, out, false)?,
+            norm: true,
+            relu,
+        })
+    }
+
+    pub(crate) fn last(vb: VarBuilder<'_>, inp: usize, out: usize) -> Result<Unary> {
+        Ok(Unary {
+            linear: Linear::new(vb.pp("mlp"), inp, out, false)?,
+            norm: false,
+            relu: false,
+        })
+    }
+
+    /// # Shapes
+    /// `[N, in]` → `[N, out]`.
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut y = self.linear.forward(x)?;
+        if self.norm {
+            y = instance_norm(&y)?;
+        }
+        if self.relu {
+            y = leaky_relu(&y, LEAKY_SLOPE)?;
+        }
+        Ok(y)
+    }
+}
+
+/// The fixed geometry of one KPConv: its kernel points and extent.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ConvShape {
+    pub(crate) radius: f32,
+    pub(crate) extent: f32,
+    pub(crate) seed: u64,
+}
+
+fn fnv1a(s: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in s.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// A KPConv whose kernel points are drawn from the network's kernel seed and the layer's name
+/// (so a config rebuilds them exactly), under the reference's variable name `KPConv.weights`.
+fn kp_layer(vb: &VarBuilder<'_>, inp: usize, out: usize, shape: ConvShape) -> Result<KpConv> {
+    let vb = vb.pp("KPConv");
+    let name = vb.prefix();
+    let kp = kernel_points(shape.radius, shape.seed ^ fnv1a(&name))?;
+    Ok(KpConv::new(vb, inp, out, kp, shape.extent)?)
+}
+
+/// `SimpleBlock`: KPConv(in → out/2) → instance norm → LeakyReLU(0.1).
+#[derive(Debug, Clone)]
+pub(crate) struct Simple {
+    pub(crate) conv: KpConv,
+}
+
+impl Simple {
+    pub(crate) fn new(
+        vb: VarBuilder<'_>,
+        inp: usize,
+        out: usize,
+        shape: ConvShape,
+    ) -> Result<Simple> {
+        Ok(Simple {
+            conv: kp_layer(&vb, inp, out / 2, shape)?,
+        })
+    }
+
+    /// # Shapes
+    /// `[N, in]` → `[N, out/2]`.
+    pub(crate) fn forward(&self, x: &Tensor, g: &Arc<KpGeometry>) -> Result<Tensor> {
+        leaky_relu(&instance_norm(&self.conv.forward(x, g)?)?, LEAKY_SLOPE)
+    }
+}
+
+/// `ResnetBottleneckBlock` (plain or strided).
+#[derive(Debug, Clone)]
+pub(crate) struct Bottleneck {
+    unary1: Option<Unary>,
+    pub(crate) conv: KpConv,
+    unary2: Unary,
+    shortcut: Option<Unary>,
+    pub(crate) strided: bool,
+}
+
+impl Bottleneck {
+    pub(crate) fn new(
+        vb: VarBuilder<'_>,
+        inp: usize,
+        out: usize,
+        shape: ConvShape,
+        strided: bool,
+    ) -> Result<Bottleneck> {
+        if out < 4 {
+            return Err(Error::Config {
+                field: "channels",
+                value: out.to_string(),
+                reason: "a bottleneck block needs at least 4 output channels",
+            });
+        }
+        let q = out / 4;
+        let unary1 = if inp != q {
+            Some(Unary::new(vb.pp("unary1"), inp, q, true)?)
+        } else {
+            None
+        };
+        let conv = kp_layer(&vb, q, q, shape)?;
+        let unary2 = Unary::new(vb.pp("unary2"), q, out, false)?;
+        let shortcut = if inp != out {
+            Some(Unary::new(vb.pp("unary_shortcut"), inp, out, false)?)
+        } else {
+            None
+        };
+        Ok(Bottleneck {
+            unary1,
+            conv,
+            unary2,
+            shortcut,
+            strided,
+        })
+    }
+
+    /// `geometry` maps this block's supports onto its queries (the next layer's points when
+    /// strided, with `pools` their neighbour lists).
+    ///
+    /// # Shapes
+    /// `[N_supports, in]` → `[N_queries, out]`.
+    pub(crate) fn forward(
+        &self,
+        x: &Tensor,
+        geometry: &Arc<KpGeometry>,
+        pools: Option<&Arc<Neighbors>>,
+    ) -> Result<Tensor> {
+        let y = match &self.unary1 {
+            Some(u) => u.forward(x)?,
+            None => x.clone(),
+        };
+        let y = leaky_relu(
+            &instance_norm(&self.conv.forward(&y, geometry)?)?,
+            LEAKY_SLOPE,
+        )?;
+        let y = self.unary2.forward(&y)?;
+        let sc = match (self.strided, pools) {
+            (true, Some(p)) => max_pool(x, p)?,
+            (true, None) => {
+                return Err(Error::Input(
+                    "a strided block needs the pooling neighbours".into(),
+                ));
+            }
+            (false, _) => x.clone(),
+        };
+        let sc = match &self.shortcut {
+            Some(u) => u.forward(&sc)?,
+            None => sc,
+        };
+        leaky_relu(&y.add(&sc)?, LEAKY_SLOPE)
+    }
+}
+
+/// Max over each query's neighbour rows, the shadow counting as a zero row (as the reference
+/// pads the features with one); the gradient goes to the first maximal neighbour.
+#[derive(Debug, Clone)]
+struct MaxPoolOp {
+    neighbors: Arc<Neighbors>,
+}
+
+/// For query `i` and channel `c`: the index of the first maximal neighbour, or `None` where
+/// the shadow's zero wins.
+fn argmax_rows(n: &Neighbors, x: &[f32], c: usize) -> Vec<Option<u32>> {
+    let m = n.num_queries();
+    let shadow = n.num_supports() as u32;
+    let mut out = vec![None; m * c];
+    for i in 0..m {
+        let row = n.row(i);
+        let has_shadow = row.contains(&shadow);
+        for ch in 0..c {
+            let mut best: Option<(f32, u32)> = has_shadow.then_some((0.0, shadow));
+            for &j in row.iter().filter(|&&j| j != shadow) {
+                let v = x[j as usize * c + ch];
+                if best.is_none_or(|(b, _)| v > b) {
+                    best = Some((v, j));
+                }
+            }
+            out[i * c + ch] = best.and_then(|(_, j)| (j != shadow).then_some(j));
+        }
+    }
+    out
+}
+
+impl CustomOp1 for MaxPoolOp {
+    fn name(&self) -> &'static str {
+        "apr-backbone-max-pool"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (n, c) = l.shape().dims2()?;
+        if n != self.neighbors.num_supports() {
+            candle_core::bail!(
+                "max pool: {n} rows for {} supports",
+                self.neighbors.num_supports()
+            );
+        }
+        let CpuStorage::F32(v) = s else {
+            candle_core::bail!("max pool: f32 features expected, got {:?}", s.dtype());
+        };
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("max pool: features must be contiguous");
+        };
+        let x = &v[a..b];
+        let arg = argmax_rows(&self.neighbors, x, c);
+        let y: Vec<f32> = arg
+            .iter()
+            .enumerate()
+            .map(|(k, j)| j.map_or(0.0, |j| x[j as usize * c + k % c]))
+            .collect();
+        Ok((
+            CpuStorage::F32(y),
+            Shape::from((self.neighbors.num_queries(), c)),
+        ))
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (n, c) = x.dims2()?;
+        let xs: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let gs: Vec<f32> = g.flatten_all()?.to_vec1()?;
+        let arg = argmax_rows(&self.neighbors, &xs, c);
+        let mut dx = vec![0f32; n * c];
+        for (k, j) in arg.iter().enumerate() {
+            if let Some(j) = j {
+                dx[*j as usize * c + k % c] += gs[k];
+            }
+        }
+        Ok(Some(Tensor::from_vec(dx, (n, c), x.device())?))
+    }
+}
+
+/// # Shapes
+/// `[N_supports, C]` → `[N_queries, C]`.
+pub(crate) fn max_pool(x: &Tensor, neighbors: &Arc<Neighbors>) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1(MaxPoolOp {
+        neighbors: neighbors.clone(),
+    })?)
+}
+
+/// `NearestUpsampleBlock`: each fine point takes the features of its closest coarse
+/// neighbour (zeros when it has none).
+///
+/// # Shapes
+/// `[N_coarse, C]` → `[N_fine, C]`.
+pub(crate) fn nearest_upsample(x: &Tensor, upsamples: &Neighbors) -> Result<Tensor> {
+    let c = x.dim(1)?;
+    let padded = Tensor::cat(&[x, &Tensor::zeros((1, c), x.dtype(), x.device())?], 0)?;
+    let first: Vec<u32> = (0..upsamples.num_queries())
+        .map(|i| upsamples.row(i)[0])
+        .collect();
+    let idx = Tensor::from_vec(first, upsamples.num_queries(), x.device())?;
+    Ok(padded.index_select(&idx, 0)?)
+}
