@@ -17,8 +17,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use apr_sparse::kpconv::{
-    KpGeometry, NeighborCalibration, Pyramid, PyramidLayer, batch_neighbors, kernel_points,
-    kpconv, kpconv_composed,
+    KpGeometry, NeighborCalibration, Pyramid, PyramidLayer, batch_neighbors, kernel_points, kpconv,
+    kpconv_composed,
 };
 use candle_core::{Device, Tensor, Var};
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -82,15 +82,30 @@ fn bench(c: &mut Criterion) {
         neighbors.width()
     );
 
-    let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../target/kpconv-bench"));
+    let dir = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../target/kpconv-bench"
+    ));
     std::fs::create_dir_all(&dir).expect("creating target/kpconv-bench");
     let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    write(&dir, "points.f32", &f32s(&points.iter().flatten().copied().collect::<Vec<f32>>()));
-    write(&dir, "kernel_points.f32", &f32s(&kp.iter().flatten().copied().collect::<Vec<f32>>()));
+    write(
+        &dir,
+        "points.f32",
+        &f32s(&points.iter().flatten().copied().collect::<Vec<f32>>()),
+    );
+    write(
+        &dir,
+        "kernel_points.f32",
+        &f32s(&kp.iter().flatten().copied().collect::<Vec<f32>>()),
+    );
     write(
         &dir,
         "neighbors.u32",
-        &neighbors.indices().iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>(),
+        &neighbors
+            .indices()
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect::<Vec<u8>>(),
     );
     write(
         &dir,
@@ -103,11 +118,11 @@ fn bench(c: &mut Criterion) {
     );
 
     let dev = Device::Cpu;
-    let x = Var::from_tensor(&Tensor::from_vec(normal(1, n * C, 1.0), (n, C), &dev).unwrap()).unwrap();
-    let w = Var::from_tensor(
-        &Tensor::from_vec(normal(2, 15 * C * C, 0.05), (15, C, C), &dev).unwrap(),
-    )
-    .unwrap();
+    let x =
+        Var::from_tensor(&Tensor::from_vec(normal(1, n * C, 1.0), (n, C), &dev).unwrap()).unwrap();
+    let w =
+        Var::from_tensor(&Tensor::from_vec(normal(2, 15 * C * C, 0.05), (15, C, C), &dev).unwrap())
+            .unwrap();
     let mut g = c.benchmark_group("kpconv_layer0");
     g.sample_size(10).measurement_time(Duration::from_secs(20));
     g.bench_function("geometry", |b| {
@@ -125,8 +140,16 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("composed_forward", |b| {
         b.iter(|| {
-            kpconv_composed(x.as_tensor(), w.as_tensor(), &points, &points, &neighbors, &kp, EXTENT)
-                .unwrap()
+            kpconv_composed(
+                x.as_tensor(),
+                w.as_tensor(),
+                &points,
+                &points,
+                &neighbors,
+                &kp,
+                EXTENT,
+            )
+            .unwrap()
         })
     });
     g.finish();

@@ -211,6 +211,17 @@ fn inputs_that_do_not_fit_are_errors() {
     let out = net.forward(&tiny, &ones).unwrap();
     let f: Vec<f32> = out.features.flatten_all().unwrap().to_vec1().unwrap();
     assert!(f.iter().all(|v| v.is_finite()));
+    // Every point of each cloud in one voxel: one layer-0 point per cloud, one coarse point,
+    // an EdgeConv graph with no neighbours, attention over one key. Defined, finite.
+    let one_a = [[5.0f32, 5.0, 0.0]];
+    let one_b = [[5.1f32, 5.0, 0.0]];
+    let single = build_pyramid(&[&one_a, &one_b], &cfg.pyramid(), None).unwrap();
+    assert!(single.layers.iter().all(|l| l.lengths == [1, 1]));
+    let ones = Tensor::ones((2, 1), DType::F32, &Device::Cpu).unwrap();
+    let out = net.forward(&single, &ones).unwrap();
+    let f: Vec<f32> = out.features.flatten_all().unwrap().to_vec1().unwrap();
+    assert!(f.iter().all(|v| v.is_finite()));
+    assert!(out.overlap_scores().unwrap().iter().all(|v| v.is_finite()));
     for bad in [
         PredatorConfig {
             first_channels: 12,

@@ -215,6 +215,7 @@ impl KpGeometry {
                 return Err(Error::invalid(what, i, "has a non-finite coordinate"));
             }
         }
+        let extent_sq = extent * extent * (1.0 + 1e-5);
         let rows: Vec<Vec<(u32, u16, f32)>> = (0..queries.len())
             .into_par_iter()
             .with_min_len(64)
@@ -229,6 +230,11 @@ impl KpGeometry {
                     for (k, kp) in kernel_points.iter().enumerate() {
                         let e = [d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]];
                         let sq = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+                        // Past (1 + 10⁻⁵)·σ² the square root exceeds σ whatever the rounding,
+                        // so w < 0: skipping those changes nothing and saves most square roots.
+                        if sq > extent_sq {
+                            continue;
+                        }
                         let w = 1.0 - sq.sqrt() / extent;
                         if w > 0.0 {
                             out.push((j, k as u16, w));
