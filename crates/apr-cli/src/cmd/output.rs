@@ -433,6 +433,43 @@ pub(crate) struct LoggedPair {
 
 /// Reads the records of an earlier evaluation with the same `settings` (its first line); a
 /// torn last line (a kill while writing) is dropped.
+/// Which settings differ, named for a person: the specific keys first (`seed` differs);
+/// when only the catch-all `options` (every parsed option, as text) differs, the first option
+/// that does (`--foo: now 1, was 0`).
+fn settings_difference(saved: &serde_json::Value, now: &serde_json::Value) -> String {
+    let Some(o) = now.as_object() else {
+        return "the settings line is not an object".into();
+    };
+    let differing: Vec<&str> = o
+        .keys()
+        .filter(|k| saved.get(k.as_str()) != o.get(k.as_str()))
+        .map(String::as_str)
+        .collect();
+    let specific: Vec<String> = differing
+        .iter()
+        .filter(|k| **k != "options")
+        .map(|k| format!("`{k}` differs"))
+        .collect();
+    if !specific.is_empty() {
+        return specific.join(", ");
+    }
+    let text = |v: Option<&serde_json::Value>| v.and_then(|v| v.as_str()).unwrap_or("").to_string();
+    let (was, is) = (text(saved.get("options")), text(o.get("options")));
+    // The options are `Args { name: value, name: value, … }`: compare field by field.
+    let fields = |s: &str| -> Vec<String> { s.split(", ").map(str::to_string).collect() };
+    let (was, is) = (fields(&was), fields(&is));
+    let bare = |f: &str| {
+        f.trim_start_matches("Args { ")
+            .trim_end_matches(" }")
+            .to_string()
+    };
+    match is.iter().zip(&was).find(|(a, b)| a != b) {
+        Some((a, b)) => format!("option `{}`, was `{}`", bare(a), bare(b)),
+        None if differing.is_empty() => "a key is missing".into(),
+        None => "`options` differs".into(),
+    }
+}
+
 pub(crate) fn read_log(
     path: &Path,
     settings: &serde_json::Value,
@@ -450,17 +487,11 @@ pub(crate) fn read_log(
         .with_context(|| format!("{}: no settings line", path.display()))?;
     let saved = first.get("settings").unwrap_or(&serde_json::Value::Null);
     if saved != settings {
-        let key = settings
-            .as_object()
-            .and_then(|o| {
-                o.keys()
-                    .find(|k| saved.get(k.as_str()) != o.get(k.as_str()))
-            })
-            .map_or("?".to_string(), Clone::clone);
         bail!(
-            "--resume: {} was written by an evaluation with other settings (`{key}` differs); \
-             give the same options, or drop --resume to start over",
-            path.display()
+            "--resume: {} was written by an evaluation with other settings ({}); give the same \
+             options, or drop --resume to start over",
+            path.display(),
+            settings_difference(saved, settings)
         );
     }
     let all: Vec<&str> = lines.collect();
@@ -575,5 +606,27 @@ impl EvalObserver for Logged<'_> {
     }
     fn should_stop(&mut self) -> bool {
         self.log.error.is_some() || crate::stop::requested()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::settings_difference;
+    use serde_json::json;
+
+    #[test]
+    fn a_refused_resume_names_the_setting_that_differs() {
+        let saved =
+            json!({"seed": 0, "icp": false, "options": "Args { seed: 0, icp: false, turn: None }"});
+        // A specific key is named, not the catch-all that also differs.
+        let now =
+            json!({"seed": 1, "icp": false, "options": "Args { seed: 1, icp: false, turn: None }"});
+        assert_eq!(settings_difference(&saved, &now), "`seed` differs");
+        // Only the catch-all differs (an option without its own key): the option is named.
+        let now = json!({"seed": 0, "icp": false, "options": "Args { seed: 0, icp: false, turn: Some(3) }"});
+        assert_eq!(
+            settings_difference(&saved, &now),
+            "option `turn: Some(3)`, was `turn: None`"
+        );
     }
 }
