@@ -312,6 +312,39 @@ pub fn circle_loss<R: Rng + ?Sized>(
     }))
 }
 
+/// Predator's ground-truth correspondences (`datasets/kitti.py`, `get_correspondences`): every
+/// pair `(i, j)` with `‖T·s_i − t_j‖ < radius` (the overlap radius, 0.45 m), from the source
+/// points already in the target frame; sorted by source, then by distance, then by index.
+pub fn correspondences_within(
+    src_aligned: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    radius: f32,
+) -> Result<Vec<(u32, u32)>> {
+    if !(radius.is_finite() && radius > 0.0) {
+        return Err(Error::invalid(
+            "overlap radius",
+            radius,
+            "must be a positive finite length [m]",
+        ));
+    }
+    if tgt.is_empty() || src_aligned.is_empty() {
+        return Ok(Vec::new());
+    }
+    let tree = apr_cloud::KdTree::new(tgt)
+        .map_err(|e| Error::invalid("target points", e, "cannot be indexed"))?;
+    let r2 = radius * radius;
+    Ok(tree
+        .within_batch(src_aligned, radius)
+        .into_iter()
+        .enumerate()
+        .flat_map(|(i, v)| {
+            v.into_iter()
+                .filter(move |n| n.distance_sq < r2)
+                .map(move |n| (i as u32, n.index))
+        })
+        .collect())
+}
+
 /// A class-balanced binary cross-entropy and the classification it implies.
 #[derive(Debug, Clone)]
 pub struct BalancedBce {

@@ -244,3 +244,22 @@ fn matchability_labels_follow_the_descriptor_nearest_neighbour() {
             .is_none()
     );
 }
+
+#[test]
+fn correspondences_are_every_pair_strictly_within_the_radius() {
+    let src = [[0.0f32, 0.0, 0.0], [5.0, 0.0, 0.0], [9.0, 0.0, 0.0]];
+    let tgt = [
+        [0.2f32, 0.0, 0.0],
+        [0.0, 0.4, 0.0],
+        [0.0, 0.45, 0.0],
+        [5.3, 0.0, 0.0],
+    ];
+    // Source 0 meets target 0 (0.2 m) and 1 (0.4 m), not 2 (exactly 0.45 m); source 1 meets
+    // target 3; source 2 nothing.
+    assert_eq!(
+        correspondences_within(&src, &tgt, 0.45).unwrap(),
+        vec![(0, 0), (0, 1), (1, 3)]
+    );
+    assert!(correspondences_within(&src, &[], 0.45).unwrap().is_empty());
+    assert!(correspondences_within(&src, &tgt, 0.0).is_err());
+}
