@@ -17,7 +17,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use apr_sparse::kpconv::{
-    KpGeometry, NeighborCalibration, Pyramid, PyramidLayer, batch_neighbors, kernel_points, kpconv,
+    KpGeometry, NeighborCalibration, PyramidConfig, build_pyramid, kernel_points, kpconv,
     kpconv_composed,
 };
 use candle_core::{Device, Tensor, Var};
@@ -60,22 +60,22 @@ fn bench(c: &mut Criterion) {
         .to_vec();
     let n = points.len();
     // The neighbour limit: the reference's calibration (80 % of points keep all neighbours)
-    // on this frame.
-    let full = batch_neighbors(&points, &[n], &points, &[n], RADIUS, Some(905)).unwrap();
-    let mut cal = NeighborCalibration::new(1, 905);
-    cal.add(&Pyramid {
-        layers: vec![PyramidLayer {
-            points: points.clone(),
-            lengths: vec![n],
-            radius: RADIUS,
-            neighbors: full,
-            pools: None,
-            upsamples: None,
-        }],
-    })
-    .unwrap();
+    // on this frame, from a one-layer pyramid cut at the histogram size as the reference does.
+    let one_layer = PyramidConfig {
+        first_subsampling: GRID,
+        conv_radius: RADIUS / GRID,
+        num_layers: 1,
+    };
+    let size = NeighborCalibration::histogram_size(5.0);
+    let mut cal = NeighborCalibration::new(1, size);
+    cal.add(&build_pyramid(&[&points], &one_layer, Some(&[size])).unwrap())
+        .unwrap();
     let limit = cal.limits(0.8)[0];
-    let neighbors = batch_neighbors(&points, &[n], &points, &[n], RADIUS, Some(limit)).unwrap();
+    let neighbors = build_pyramid(&[&points], &one_layer, Some(&[limit]))
+        .unwrap()
+        .layers
+        .remove(0)
+        .neighbors;
     let kp = kernel_points(RADIUS, 0).unwrap();
     eprintln!(
         "kpconv bench: {n} points at {GRID} m, {} neighbour columns (80th percentile), {C} -> {C}",

@@ -379,6 +379,7 @@ pub fn linear_composed(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::max_abs_diff;
     use candle_core::{DType, Device, Var};
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -398,19 +399,6 @@ mod tests {
         (x, w, b)
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap()
-    }
-
     /// Values and all three gradients against the candle-ops oracle in f64, on sizes that
     /// cross the forward and backward chunk boundaries, for both activations.
     #[test]
@@ -426,7 +414,7 @@ mod tests {
             let fused = linear(&x, &w, &b, act).unwrap();
             let composed = linear_composed(&x, &w, &b, act).unwrap();
             assert!(
-                max_diff(&fused, &composed) < 1e-12,
+                max_abs_diff(&fused, &composed) < 1e-12,
                 "values at {n}×{c_in}→{c_out}"
             );
             let gf = (&fused * &probe)
@@ -447,9 +435,9 @@ mod tests {
                 assert_eq!(a.dims(), c.dims(), "{what} gradient shape");
                 let scale = 1.0 + n as f64 * 1e-3;
                 assert!(
-                    max_diff(a, c) < 1e-10 * scale,
+                    max_abs_diff(a, c) < 1e-10 * scale,
                     "{what} gradient at {n}×{c_in}→{c_out}: {}",
-                    max_diff(a, c)
+                    max_abs_diff(a, c)
                 );
             }
             if act == Activation::Relu {

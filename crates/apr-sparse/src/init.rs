@@ -24,10 +24,16 @@ fn fnv1a(s: &str) -> u64 {
     h
 }
 
+/// The seed of the stream that serves `name` under `seed` (`seed` xor the FNV-1a hash of the
+/// name), for anything else a network draws per layer (e.g. KPConv's kernel points).
+pub fn name_seed(seed: u64, name: &str) -> u64 {
+    seed ^ fnv1a(name)
+}
+
 /// The values `init` gives a variable called `name` of shape `shape` under `seed`.
 pub fn seeded_values(init: Init, shape: &Shape, name: &str, seed: u64) -> Vec<f64> {
     let n = shape.elem_count();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ fnv1a(name));
+    let mut rng = ChaCha8Rng::seed_from_u64(name_seed(seed, name));
     let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| -> Vec<f64> {
         (0..n)
             .map(|_| lo + (up - lo) * rng.random::<f64>())

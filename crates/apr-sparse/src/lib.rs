@@ -52,6 +52,8 @@ pub mod runtime;
 mod simd;
 mod storage;
 pub mod tensor;
+#[cfg(test)]
+mod testing;
 
 pub use conv::{
     ConvKind, ConvSpec, SparseConv3d, minkowski_init, sparse_conv, sparse_conv_composed,
@@ -61,5 +63,5 @@ pub use error::{Error, Result};
 pub use init::seeded_var_builder;
 pub use kernel_map::{KernelMap, MapKind, kernel_offsets};
 pub use manager::CoordinateManager;
-pub use norm::{BatchNorm, BatchNormConfig};
+pub use norm::{BatchNorm, BatchNormConfig, instance_norm};
 pub use tensor::SparseTensor;

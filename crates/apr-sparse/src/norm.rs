@@ -344,6 +344,28 @@ pub fn batch_norm_train_composed(
         .broadcast_add(beta)?)
 }
 
+/// PyTorch's `InstanceNorm1d(C)` on the `[1, C, N]` view of `[N, C]` features (no affine
+/// parameters, no running statistics; Predator's "BatchNormBlock"): per channel over the rows,
+/// `(x − μ)/√(σ² + ε)` with the biased variance. It is the training-mode batch norm's fused
+/// kernel with `γ = 1`, `β = 0`, so it shares that kernel's backward and determinism.
+///
+/// # Shapes
+/// * `x`: `[N, C]`; result `[N, C]`
+pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let d = x.dims();
+    if d.len() != 2 {
+        return Err(Error::shape("instance norm input", "[N, C]", d));
+    }
+    let ones = Tensor::ones(d[1], x.dtype(), x.device())?;
+    let zeros = Tensor::zeros(d[1], x.dtype(), x.device())?;
+    let op = BatchNormTrainOp {
+        eps,
+        relu: false,
+        stats: Arc::new(Mutex::new(None)),
+    };
+    Ok(x.contiguous()?.apply_op3(&ones, &zeros, op)?)
+}
+
 /// Batch normalisation with running statistics; see the module docs.
 #[derive(Debug, Clone)]
 pub struct BatchNorm {
@@ -503,5 +525,39 @@ impl BatchNorm {
     /// * `x`: features `[N, C]`; result: features `[N, C]` on the same coordinates
     pub fn forward_relu(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
         x.with_features(self.forward_features_relu(x.features(), train)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::max_abs_diff;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn instance_norm_is_the_composed_normalisation_without_affine() {
+        let d = Device::Cpu;
+        let v: Vec<f64> = (0..7 * 5)
+            .map(|i| ((i * 37 % 11) as f64 - 4.0) * 0.3)
+            .collect();
+        let x = Var::from_vec(v, (7, 5), &d).unwrap();
+        let y = instance_norm(x.as_tensor(), 1e-5).unwrap();
+        let (one, zero) = (
+            Tensor::ones(5, DType::F64, &d).unwrap(),
+            Tensor::zeros(5, DType::F64, &d).unwrap(),
+        );
+        let want = batch_norm_train_composed(x.as_tensor(), &one, &zero, 1e-5).unwrap();
+        assert!(max_abs_diff(&y, &want) < 1e-12);
+        let r =
+            Tensor::from_vec((0..35).map(|i| (i % 4) as f64 - 1.5).collect(), (7, 5), &d).unwrap();
+        let g = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gw = want.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
+        let (a, b) = (
+            g.get(x.as_tensor()).unwrap(),
+            gw.get(x.as_tensor()).unwrap(),
+        );
+        assert!(max_abs_diff(b, &b.zeros_like().unwrap()) > 1e-3);
+        assert!(max_abs_diff(a, b) < 1e-12);
+        assert!(instance_norm(&x.as_tensor().flatten_all().unwrap(), 1e-5).is_err());
     }
 }

@@ -2,6 +2,7 @@
 
 use std::sync::Arc;
 
+use apr_sparse::dense::Activation;
 use apr_sparse::kpconv::{KpConv, KpGeometry, Neighbors, kernel_points};
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
@@ -20,20 +21,17 @@ pub(crate) fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
     Ok(x.maximum(&x.affine(slope, 0.0)?)?)
 }
 
-/// PyTorch's `InstanceNorm1d(C)` (no affine, no running statistics) on a `[1, C, N]` view of
-/// `[N, C]` features: per channel, over all rows, biased variance.
+/// Predator's "BatchNormBlock": an instance norm over all points of the pair.
 ///
 /// # Shapes
 /// `[N, C]` → `[N, C]`.
 pub(crate) fn instance_norm(x: &Tensor) -> Result<Tensor> {
-    let mean = x.mean_keepdim(0)?;
-    let xc = x.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(0)?;
-    Ok(xc.broadcast_div(&var.affine(1.0, NORM_EPS)?.sqrt()?)?)
+    Ok(apr_sparse::instance_norm(x, NORM_EPS)?)
 }
 
-/// A bias-free linear map stored as PyTorch's `nn.Linear.weight` `[out, in]`, initialised as
-/// PyTorch does (`U(−1/√in, 1/√in)`).
+/// A linear map stored as PyTorch's `nn.Linear` (`weight` `[out, in]`, optional `bias`),
+/// initialised as PyTorch does (`U(−1/√in, 1/√in)`); with a bias it is apr-sparse's fused
+/// dense layer.
 #[derive(Debug, Clone)]
 pub(crate) struct Linear {
     weight: Tensor,
@@ -64,10 +62,9 @@ impl Linear {
     /// # Shapes
     /// `[N, in]` → `[N, out]`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.matmul(&self.weight.t()?)?;
         Ok(match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+            Some(b) => apr_sparse::dense::linear(x, &self.weight, b, Activation::Identity)?,
+            None => x.matmul(&self.weight.t()?)?,
         })
     }
 }
@@ -120,21 +117,12 @@ pub(crate) struct ConvShape {
     pub(crate) seed: u64,
 }
 
-fn fnv1a(s: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in s.bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
-}
-
 /// A KPConv whose kernel points are drawn from the network's kernel seed and the layer's name
 /// (so a config rebuilds them exactly), under the reference's variable name `KPConv.weights`.
 fn kp_layer(vb: &VarBuilder<'_>, inp: usize, out: usize, shape: ConvShape) -> Result<KpConv> {
     let vb = vb.pp("KPConv");
     let name = vb.prefix();
-    let kp = kernel_points(shape.radius, shape.seed ^ fnv1a(&name))?;
+    let kp = kernel_points(shape.radius, apr_sparse::init::name_seed(shape.seed, &name))?;
     Ok(KpConv::new(vb, inp, out, kp, shape.extent)?)
 }
 

@@ -7,7 +7,7 @@ use candle_core::{D, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::blocks::{Linear, leaky_relu};
+use super::blocks::{Linear, instance_norm, leaky_relu};
 use crate::{Error, Result};
 
 /// One layer of the module.
@@ -23,12 +23,6 @@ pub enum GnnLayer {
 
 /// Slope of the module's LeakyReLU.
 const SLOPE: f64 = 0.2;
-
-/// `InstanceNorm` over the rows of each channel (the `N·k` positions of a `[1, C, N, k]`
-/// tensor, or the `N` of `[1, C, N]`).
-fn norm_rows(x: &Tensor) -> Result<Tensor> {
-    super::blocks::instance_norm(x)
-}
 
 /// The `k` nearest other points of each point (closest first; the first of the `k + 1`
 /// nearest is dropped, as the reference drops its top-k's first column). With fewer than
@@ -88,7 +82,7 @@ impl SelfAttention {
                 let idx = Tensor::from_slice(&idx, idx.len(), f.device())?;
                 edge_features(f, &idx, k)?
             };
-            let y = leaky_relu(&norm_rows(&conv.forward(&e)?)?, SLOPE)?;
+            let y = leaky_relu(&instance_norm(&conv.forward(&e)?)?, SLOPE)?;
             let out = y.dim(1)?;
             Ok(y.reshape((n, k.max(1), out))?.max(1)?)
         };
@@ -96,7 +90,7 @@ impl SelfAttention {
         let x2 = edge(&x1, &self.conv2)?;
         let x3 = Tensor::cat(&[x, &x1, &x2], 1)?;
         debug_assert_eq!(x3.dim(1)?, 4 * c);
-        leaky_relu(&norm_rows(&self.conv3.forward(&x3)?)?, SLOPE)
+        leaky_relu(&instance_norm(&self.conv3.forward(&x3)?)?, SLOPE)
     }
 }
 
@@ -160,7 +154,7 @@ impl Cross {
         let msg = msg.permute((1, 2, 0))?.contiguous()?.reshape((n, c))?;
         let msg = self.merge.forward(&msg)?;
         let h = self.mlp1.forward(&Tensor::cat(&[x, &msg], 1)?)?;
-        let h = norm_rows(&h)?.relu()?;
+        let h = instance_norm(&h)?.relu()?;
         self.mlp2.forward(&h)
     }
 }

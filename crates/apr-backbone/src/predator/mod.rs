@@ -40,9 +40,8 @@
 mod blocks;
 mod gnn;
 
-use std::sync::Arc;
 
-use apr_sparse::kpconv::{KpGeometry, Neighbors, Pyramid, PyramidConfig};
+use apr_sparse::kpconv::{Pyramid, PyramidConfig};
 use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -246,10 +245,8 @@ enum EncoderBlock {
 #[derive(Debug, Clone)]
 struct EncoderStep {
     block: EncoderBlock,
-    /// Layer of the block's supports.
+    /// Layer of the block's supports (the features entering a strided block are a skip).
     layer: usize,
-    /// Whether the features entering it are a skip.
-    skip: bool,
 }
 
 /// Predator's KPFCNN (module docs).
@@ -286,45 +283,34 @@ impl Predator {
         let mut encoder = Vec::new();
         let mut skip_dims = Vec::new();
         let (mut inp, mut out) = (c.in_channels, c.first_channels);
-        let mut i = 0;
-        let push =
-            |block: EncoderBlock, layer: usize, skip: bool, encoder: &mut Vec<EncoderStep>| {
-                encoder.push(EncoderStep { block, layer, skip });
-            };
         let eb = vb.pp("encoder_blocks");
-        push(
-            EncoderBlock::Simple(Simple::new(eb.pp(i), inp, out, shape(0))?),
+        let mut block = |layer: usize, step: EncoderBlock| {
+            encoder.push(EncoderStep { block: step, layer });
+        };
+        block(
             0,
-            false,
-            &mut encoder,
+            EncoderBlock::Simple(Simple::new(eb.pp(0), inp, out, shape(0))?),
         );
-        i += 1;
         inp = out / 2;
-        push(
-            EncoderBlock::Bottleneck(Bottleneck::new(eb.pp(i), inp, out, shape(0), false)?),
+        block(
             0,
-            false,
-            &mut encoder,
+            EncoderBlock::Bottleneck(Bottleneck::new(eb.pp(1), inp, out, shape(0), false)?),
         );
-        i += 1;
         inp = out;
+        let mut i = 2;
         for l in 1..c.num_layers {
             skip_dims.push(inp);
-            push(
-                EncoderBlock::Bottleneck(Bottleneck::new(eb.pp(i), inp, out, shape(l - 1), true)?),
+            block(
                 l - 1,
-                true,
-                &mut encoder,
+                EncoderBlock::Bottleneck(Bottleneck::new(eb.pp(i), inp, out, shape(l - 1), true)?),
             );
             i += 1;
             inp = out;
             out *= 2;
             for _ in 0..2 {
-                push(
-                    EncoderBlock::Bottleneck(Bottleneck::new(eb.pp(i), inp, out, shape(l), false)?),
+                block(
                     l,
-                    false,
-                    &mut encoder,
+                    EncoderBlock::Bottleneck(Bottleneck::new(eb.pp(i), inp, out, shape(l), false)?),
                 );
                 i += 1;
                 inp = out;
@@ -413,9 +399,8 @@ impl Predator {
                     let pools = here.pools.as_ref().ok_or_else(|| {
                         Error::Input(format!("layer {} has no pooling neighbours", step.layer))
                     })?;
-                    let g: Arc<KpGeometry> = b.conv.geometry(&next.points, &here.points, pools)?;
-                    let pools: Arc<Neighbors> = Arc::new(pools.clone());
-                    x = b.forward(&x, &g, Some(&pools))?;
+                    let g = b.conv.geometry(&next.points, &here.points, pools)?;
+                    x = b.forward(&x, &g, Some(pools))?;
                 }
                 EncoderBlock::Bottleneck(b) => {
                     let g = b
@@ -424,10 +409,6 @@ impl Predator {
                     x = b.forward(&x, &g, None)?;
                 }
             }
-            debug_assert_eq!(
-                step.skip,
-                matches!(&step.block, EncoderBlock::Bottleneck(b) if b.strided)
-            );
         }
         // Overlap attention at the coarsest layer.
         let coarse = &pyramid.layers[c.num_layers - 1];

@@ -1,6 +1,8 @@
 //! Neighbour lists and the influence of every kernel point on every neighbour, computed once
 //! per layer from the coordinates (nothing here depends on features or weights).
 
+use std::sync::Arc;
+
 use rayon::prelude::*;
 
 use crate::{Error, Result};
@@ -158,12 +160,11 @@ impl Influence {
 /// number of neighbours with positive features).
 #[derive(Debug, Clone, PartialEq)]
 pub struct KpGeometry {
-    pub(crate) num_queries: usize,
-    pub(crate) num_supports: usize,
     pub(crate) num_kernel_points: usize,
     pub(crate) by_query: Influence,
     pub(crate) by_support: Influence,
-    pub(crate) neighbors: Neighbors,
+    /// Shared with the pyramid (and the pooling) rather than copied per KPConv.
+    pub(crate) neighbors: Arc<Neighbors>,
 }
 
 impl KpGeometry {
@@ -174,7 +175,7 @@ impl KpGeometry {
     pub fn new(
         queries: &[[f32; 3]],
         supports: &[[f32; 3]],
-        neighbors: &Neighbors,
+        neighbors: &Arc<Neighbors>,
         kernel_points: &[[f32; 3]],
         extent: f32,
     ) -> Result<KpGeometry> {
@@ -268,23 +269,21 @@ impl KpGeometry {
         };
         let by_support = by_query.transposed(supports.len());
         Ok(KpGeometry {
-            num_queries: queries.len(),
-            num_supports: supports.len(),
             num_kernel_points: kernel_points.len(),
             by_query,
             by_support,
-            neighbors: neighbors.clone(),
+            neighbors: Arc::clone(neighbors),
         })
     }
 
     /// Number of query (output) points.
     pub fn num_queries(&self) -> usize {
-        self.num_queries
+        self.neighbors.num_queries()
     }
 
     /// Number of support (input) points.
     pub fn num_supports(&self) -> usize {
-        self.num_supports
+        self.neighbors.num_supports()
     }
 
     /// Number of kernel points.
@@ -306,7 +305,7 @@ impl KpGeometry {
     /// than zero (KPConv's normalisation; shadow neighbours have zero features and never
     /// count). `positive[j]` says whether support `j`'s features sum to more than zero.
     pub(crate) fn inverse_counts(&self, positive: &[bool]) -> Vec<f64> {
-        (0..self.num_queries)
+        (0..self.num_queries())
             .map(|i| {
                 let n = self
                     .neighbors

@@ -121,7 +121,7 @@ impl KpConv {
         &self,
         queries: &[[f32; 3]],
         supports: &[[f32; 3]],
-        neighbors: &Neighbors,
+        neighbors: &Arc<Neighbors>,
     ) -> Result<Arc<KpGeometry>> {
         Ok(Arc::new(KpGeometry::new(
             queries,

@@ -2,7 +2,6 @@
 
 use std::sync::Arc;
 
-use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -187,15 +186,11 @@ impl KpConvOp {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
-    ) -> candle_core::Result<(Vec<T>, Shape)> {
+    ) -> candle_core::Result<Vec<T>> {
         let g = &self.geometry;
         let (n, c_in) = l1.shape().dims2()?;
         let (k, a, c_out) = l2.shape().dims3()?;
-        let (n_in, n_out) = if self.transposed {
-            (g.num_queries, g.num_supports)
-        } else {
-            (g.num_supports, g.num_queries)
-        };
+        let n_in = self.num_rows().1;
         if n != n_in || k != g.num_kernel_points || a != c_in {
             candle_core::bail!(
                 "apr-sparse kpconv: features {:?} / weight {:?} do not fit a geometry of {} inputs and {} kernel points",
@@ -208,8 +203,25 @@ impl KpConvOp {
         let x = storage::contiguous::<T>(s1, l1, &"apr-sparse kpconv: features")?;
         let w = storage::contiguous::<T>(s2, l2, &"apr-sparse kpconv: weight")?;
         let scale = (!self.transposed).then(|| g.inverse_counts(&positive_rows(x, c_in)));
-        let y = gather_gemm(self.influence(), k, x, c_in, w, c_out, scale.as_deref());
-        Ok((y, Shape::from((n_out, c_out))))
+        Ok(gather_gemm(
+            self.influence(),
+            k,
+            x,
+            c_in,
+            w,
+            c_out,
+            scale.as_deref(),
+        ))
+    }
+
+    /// `(output rows, input rows)`.
+    fn num_rows(&self) -> (usize, usize) {
+        let g = &self.geometry;
+        if self.transposed {
+            (g.num_supports(), g.num_queries())
+        } else {
+            (g.num_queries(), g.num_supports())
+        }
     }
 }
 
@@ -225,21 +237,9 @@ impl CustomOp2 for KpConvOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        match (s1, s2) {
-            (CpuStorage::F32(_), CpuStorage::F32(_)) => {
-                let (y, s) = self.run::<f32>(s1, l1, s2, l2)?;
-                Ok((CpuStorage::F32(y), s))
-            }
-            (CpuStorage::F64(_), CpuStorage::F64(_)) => {
-                let (y, s) = self.run::<f64>(s1, l1, s2, l2)?;
-                Ok((CpuStorage::F64(y), s))
-            }
-            _ => candle_core::bail!(
-                "apr-sparse kpconv: features and weight must both be f32 or both f64, got {:?} and {:?}",
-                s1.dtype(),
-                s2.dtype()
-            ),
-        }
+        let shape = Shape::from((self.num_rows().0, l2.shape().dims3()?.2));
+        let y = storage::by_float_type!(s1, "apr-sparse kpconv", |T| self.run::<T>(s1, l1, s2, l2));
+        Ok((y, shape))
     }
 
     fn bwd(
@@ -299,18 +299,17 @@ impl KpWeightGradOp {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
-    ) -> candle_core::Result<(Vec<T>, Shape)> {
+    ) -> candle_core::Result<Vec<T>> {
         let g = &self.geometry;
         let (n_in, c_in) = l1.shape().dims2()?;
         let (n_out, c_out) = l2.shape().dims2()?;
-        if n_in != g.num_supports || n_out != g.num_queries {
+        if n_in != g.num_supports() || n_out != g.num_queries() {
             candle_core::bail!("apr-sparse kpconv weight gradient: shapes do not fit the geometry");
         }
         let x = storage::contiguous::<T>(s1, l1, &"apr-sparse kpconv: features")?;
         let gr = storage::contiguous::<T>(s2, l2, &"apr-sparse kpconv: output gradient")?;
         let k = g.num_kernel_points;
-        let dw = weight_grad(&g.by_query, k, x, c_in, gr, c_out);
-        Ok((dw, Shape::from((k, c_in, c_out))))
+        Ok(weight_grad(&g.by_query, k, x, c_in, gr, c_out))
     }
 }
 
@@ -326,17 +325,14 @@ impl CustomOp2 for KpWeightGradOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        match (s1, s2) {
-            (CpuStorage::F32(_), CpuStorage::F32(_)) => {
-                let (y, s) = self.run::<f32>(s1, l1, s2, l2)?;
-                Ok((CpuStorage::F32(y), s))
-            }
-            (CpuStorage::F64(_), CpuStorage::F64(_)) => {
-                let (y, s) = self.run::<f64>(s1, l1, s2, l2)?;
-                Ok((CpuStorage::F64(y), s))
-            }
-            _ => candle_core::bail!("apr-sparse kpconv weight gradient: mixed dtypes"),
-        }
+        let shape = Shape::from((
+            self.geometry.num_kernel_points,
+            l1.shape().dims2()?.1,
+            l2.shape().dims2()?.1,
+        ));
+        let dw = storage::by_float_type!(s1, "apr-sparse kpconv weight gradient", |T| self
+            .run::<T>(s1, l1, s2, l2));
+        Ok((dw, shape))
     }
 }
 
@@ -371,7 +367,7 @@ pub fn kpconv(features: &Tensor, weight: &Tensor, geometry: &Arc<KpGeometry>) ->
     check_args(
         features,
         weight,
-        geometry.num_supports,
+        geometry.num_supports(),
         geometry.num_kernel_points,
     )?;
     let op = KpConvOp {

@@ -21,6 +21,8 @@
 //! counts of every layer over training pairs, the limit of a layer being the count below which
 //! `keep_ratio` (0.8) of its points fall.
 
+use std::sync::Arc;
+
 use apr_cloud::KdTree;
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
@@ -91,13 +93,13 @@ pub struct PyramidLayer {
     /// Neighbourhood radius `r_l` \[m\].
     pub radius: f32,
     /// Radius-`r_l` neighbours among this layer's points.
-    pub neighbors: Neighbors,
+    pub neighbors: Arc<Neighbors>,
     /// For the next layer's points, their radius-`r_l` neighbours among these (`None` on the
     /// last layer).
-    pub pools: Option<Neighbors>,
+    pub pools: Option<Arc<Neighbors>>,
     /// For these points, their radius-`2 r_l` neighbours among the next layer's (`None` on
     /// the last layer).
-    pub upsamples: Option<Neighbors>,
+    pub upsamples: Option<Arc<Neighbors>>,
 }
 
 /// The input pyramid of a batch of clouds (Predator: the source and the target of a pair).
@@ -161,6 +163,77 @@ fn offsets(lengths: &[usize]) -> Vec<usize> {
     o
 }
 
+/// Stacked clouds with one k-d tree per cloud, built once and searched as often as a layer
+/// needs (its own neighbours, the pooling from it, the upsampling onto it).
+struct Indexed<'a> {
+    points: &'a [[f32; 3]],
+    offsets: Vec<usize>,
+    trees: Vec<Option<KdTree>>,
+}
+
+impl<'a> Indexed<'a> {
+    fn new(points: &'a [[f32; 3]], lengths: &[usize]) -> Result<Indexed<'a>> {
+        let offsets = offsets(lengths);
+        if offsets.last() != Some(&points.len()) {
+            return Err(Error::invalid(
+                "batch lengths",
+                format!("{lengths:?}"),
+                "must add up to the number of points",
+            ));
+        }
+        let trees = offsets
+            .windows(2)
+            .map(|w| {
+                let cloud = &points[w[0]..w[1]];
+                (!cloud.is_empty())
+                    .then(|| KdTree::new(cloud))
+                    .transpose()
+                    .map_err(|e| Error::invalid("support points", e, "cannot be indexed"))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Indexed {
+            points,
+            offsets,
+            trees,
+        })
+    }
+
+    /// For each point of `queries` (stacked as `query_offsets`, cloud for cloud with these),
+    /// the points of the same cloud strictly within `radius`, closest first.
+    fn within(
+        &self,
+        queries: &[[f32; 3]],
+        query_offsets: &[usize],
+        radius: f32,
+        limit: Option<usize>,
+    ) -> Result<Neighbors> {
+        if query_offsets.len() != self.offsets.len() {
+            return Err(Error::invalid(
+                "batch lengths",
+                format!("{} vs {}", query_offsets.len() - 1, self.offsets.len() - 1),
+                "queries and supports must come in the same number of clouds",
+            ));
+        }
+        let r2 = radius * radius;
+        let mut rows: Vec<Vec<u32>> = Vec::with_capacity(queries.len());
+        for (b, tree) in self.trees.iter().enumerate() {
+            let qs = &queries[query_offsets[b]..query_offsets[b + 1]];
+            let Some(tree) = tree else {
+                rows.extend(std::iter::repeat_n(Vec::new(), qs.len()));
+                continue;
+            };
+            let first = self.offsets[b];
+            rows.par_extend(tree.within_batch(qs, radius).into_par_iter().map(|v| {
+                v.into_iter()
+                    .filter(|n| n.distance_sq < r2)
+                    .map(|n| (first + n.index as usize) as u32)
+                    .collect::<Vec<u32>>()
+            }));
+        }
+        Neighbors::from_rows(self.points.len(), &rows, limit)
+    }
+}
+
 /// For each query, its supports within `radius` (strictly) in the same cloud, closest first
 /// (ties by index), as stacked indices; cut to `limit` columns when given.
 pub fn batch_neighbors(
@@ -171,42 +244,15 @@ pub fn batch_neighbors(
     radius: f32,
     limit: Option<usize>,
 ) -> Result<Neighbors> {
-    if query_lengths.len() != support_lengths.len() {
-        return Err(Error::invalid(
-            "batch lengths",
-            format!("{} vs {}", query_lengths.len(), support_lengths.len()),
-            "queries and supports must come in the same number of clouds",
-        ));
-    }
     let qo = offsets(query_lengths);
-    let so = offsets(support_lengths);
-    if qo.last() != Some(&queries.len()) || so.last() != Some(&supports.len()) {
+    if qo.last() != Some(&queries.len()) {
         return Err(Error::invalid(
             "batch lengths",
-            format!("{query_lengths:?} / {support_lengths:?}"),
-            "must add up to the numbers of query and support points",
+            format!("{query_lengths:?}"),
+            "must add up to the number of query points",
         ));
     }
-    let r2 = radius * radius;
-    let mut rows: Vec<Vec<u32>> = Vec::with_capacity(queries.len());
-    for b in 0..query_lengths.len() {
-        let sup = &supports[so[b]..so[b + 1]];
-        let qs = &queries[qo[b]..qo[b + 1]];
-        if sup.is_empty() {
-            rows.extend(std::iter::repeat_n(Vec::new(), qs.len()));
-            continue;
-        }
-        let tree = KdTree::new(sup)
-            .map_err(|e| Error::invalid("support points", e, "cannot be indexed"))?;
-        let found = tree.within_batch(qs, radius);
-        rows.par_extend(found.into_par_iter().map(|v| {
-            v.into_iter()
-                .filter(|n| n.distance_sq < r2)
-                .map(|n| (so[b] + n.index as usize) as u32)
-                .collect::<Vec<u32>>()
-        }));
-    }
-    Neighbors::from_rows(supports.len(), &rows, limit)
+    Indexed::new(supports, support_lengths)?.within(queries, &qo, radius, limit)
 }
 
 /// Builds the pyramid of `clouds` (their layer-0 points, already on the first grid), cutting
@@ -229,50 +275,71 @@ pub fn build_pyramid(
     if let Some(b) = clouds.iter().position(|c| c.is_empty()) {
         return Err(Error::invalid("cloud", b, "has no points"));
     }
-    let mut points: Vec<[f32; 3]> = clouds.iter().flat_map(|c| c.iter().copied()).collect();
-    let mut lengths: Vec<usize> = clouds.iter().map(|c| c.len()).collect();
-    let mut layers = Vec::with_capacity(config.num_layers);
+    // The points of every layer: each the grid subsampling of the one before, cloud by cloud.
+    let mut levels: Vec<(Vec<[f32; 3]>, Vec<usize>)> = vec![(
+        clouds.iter().flat_map(|c| c.iter().copied()).collect(),
+        clouds.iter().map(|c| c.len()).collect(),
+    )];
+    for l in 0..config.num_layers - 1 {
+        let dl = 2.0 * config.radius(l) / config.conv_radius;
+        let (points, lengths) = &levels[l];
+        let o = offsets(lengths);
+        let (mut next_points, mut next_lengths) = (Vec::new(), Vec::with_capacity(lengths.len()));
+        for w in o.windows(2) {
+            let sub = grid_subsample(&points[w[0]..w[1]], dl)?;
+            next_lengths.push(sub.len());
+            next_points.extend(sub);
+        }
+        levels.push((next_points, next_lengths));
+    }
+    // One set of trees per layer serves its neighbours, the pooling from it and the
+    // upsampling onto it.
+    let indexed: Vec<Indexed<'_>> = levels
+        .iter()
+        .map(|(p, n)| Indexed::new(p, n))
+        .collect::<Result<_>>()?;
+    let mut links = Vec::with_capacity(config.num_layers);
     for l in 0..config.num_layers {
         let r = config.radius(l);
         let limit = limits.map(|v| v[l]);
-        let neighbors = batch_neighbors(&points, &lengths, &points, &lengths, r, limit)?;
-        let (pools, upsamples, next) = if l + 1 < config.num_layers {
-            let dl = 2.0 * r / config.conv_radius;
-            let o = offsets(&lengths);
-            let mut next_points = Vec::new();
-            let mut next_lengths = Vec::with_capacity(lengths.len());
-            for b in 0..lengths.len() {
-                let sub = grid_subsample(&points[o[b]..o[b + 1]], dl)?;
-                next_lengths.push(sub.len());
-                next_points.extend(sub);
-            }
-            let pools = batch_neighbors(&next_points, &next_lengths, &points, &lengths, r, limit)?;
-            let ups = batch_neighbors(
-                &points,
-                &lengths,
-                &next_points,
-                &next_lengths,
-                2.0 * r,
-                limit,
-            )?;
-            (Some(pools), Some(ups), Some((next_points, next_lengths)))
-        } else {
-            (None, None, None)
+        let here = &indexed[l];
+        let neighbors = here.within(here.points, &here.offsets, r, limit)?;
+        let (pools, upsamples) = match indexed.get(l + 1) {
+            Some(next) => (
+                Some(Arc::new(here.within(
+                    next.points,
+                    &next.offsets,
+                    r,
+                    limit,
+                )?)),
+                Some(Arc::new(next.within(
+                    here.points,
+                    &here.offsets,
+                    2.0 * r,
+                    limit,
+                )?)),
+            ),
+            None => (None, None),
         };
-        layers.push(PyramidLayer {
-            points: std::mem::take(&mut points),
-            lengths: std::mem::take(&mut lengths),
-            radius: r,
-            neighbors,
-            pools,
-            upsamples,
-        });
-        if let Some((p, n)) = next {
-            points = p;
-            lengths = n;
-        }
+        links.push((r, Arc::new(neighbors), pools, upsamples));
     }
-    Ok(Pyramid { layers })
+    drop(indexed);
+    Ok(Pyramid {
+        layers: levels
+            .into_iter()
+            .zip(links)
+            .map(
+                |((points, lengths), (radius, neighbors, pools, upsamples))| PyramidLayer {
+                    points,
+                    lengths,
+                    radius,
+                    neighbors,
+                    pools,
+                    upsamples,
+                },
+            )
+            .collect(),
+    })
 }
 
 /// Predator's neighbour-limit calibration (`calibrate_neighbors`).
@@ -479,7 +546,7 @@ mod tests {
             points: vec![[0.0; 3]; rows.len()],
             lengths: vec![rows.len()],
             radius: 1.0,
-            neighbors: n,
+            neighbors: Arc::new(n),
             pools: None,
             upsamples: None,
         };

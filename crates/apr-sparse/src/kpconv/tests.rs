@@ -2,6 +2,7 @@
 //! differences, precision, thread-count determinism, bad input and the layer.
 
 use super::*;
+use crate::testing::max_abs_diff;
 use candle_core::{DType, Device, Var};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -63,7 +64,7 @@ fn features(n: usize, c: usize, rng: &mut ChaCha8Rng) -> Vec<f64> {
 struct Case {
     queries: Vec<[f32; 3]>,
     supports: Vec<[f32; 3]>,
-    neighbors: Neighbors,
+    neighbors: Arc<Neighbors>,
     kp: Vec<[f32; 3]>,
     extent: f32,
     x: Vec<f64>,
@@ -80,7 +81,7 @@ fn case(seed: u64, c_in: usize, c_out: usize) -> Case {
     let mut queries: Vec<[f32; 3]> = supports.iter().step_by(3).copied().collect();
     queries.push([50.0, 50.0, 0.0]);
     let radius = 1.0;
-    let neighbors = radius_neighbors(&queries, &supports, radius, Some(12));
+    let neighbors = Arc::new(radius_neighbors(&queries, &supports, radius, Some(12)));
     let kp = kernel_points(radius, seed).unwrap();
     let x = features(supports.len(), c_in, &mut rng);
     let w: Vec<f64> = (0..15 * c_in * c_out)
@@ -138,21 +139,6 @@ impl Case {
     }
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    a.to_dtype(DType::F64)
-        .unwrap()
-        .sub(&b.to_dtype(DType::F64).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
-}
-
 fn values(t: &Tensor) -> Vec<f64> {
     t.to_dtype(DType::F64)
         .unwrap()
@@ -169,7 +155,7 @@ fn a_hand_computed_neighbourhood() {
     // with a negative feature (the first, influence 1; not counted), then shadow padding.
     let queries = [[0.0f32, 0.0, 0.0]];
     let supports = [[1.0f32, 0.0, 0.0], [0.25, 0.0, 0.0], [0.0, 0.0, 0.0]];
-    let neighbors = Neighbors::new(3, 5, vec![2, 1, 0, 3, 3]).unwrap();
+    let neighbors = Arc::new(Neighbors::new(3, 5, vec![2, 1, 0, 3, 3]).unwrap());
     let kp = vec![[0.0f32; 3], [1.0, 0.0, 0.0]];
     let g = Arc::new(KpGeometry::new(&queries, &supports, &neighbors, &kp, 0.5).unwrap());
     assert_eq!(g.num_influences(), 3);
