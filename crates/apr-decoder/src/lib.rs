@@ -50,8 +50,8 @@ mod pairs;
 
 pub use chamfer::{ChamferTarget, chamfer_distance, chamfer_distance_to};
 pub use circle::{
-    BalancedBce, CircleConfig, CircleOutput, balanced_bce, circle_loss, correspondences_within,
-    matchability_loss, overlap_loss,
+    BalancedBce, CircleConfig, CircleOutput, balanced_bce, circle_loss, matchability_loss,
+    overlap_loss,
 };
 pub use config::{
     Anchor, Architecture, AsymmetricConfig, DecoderConfig, OffsetMode, PAPER_HIDDEN_SIZES,

@@ -4,8 +4,10 @@
 //! feature-match recall Predator selects models by.
 //!
 //! All of them take the *ground-truth-aligned* source points (the raw, non-augmented source
-//! transformed into the target frame) and the correspondences `(i, j)` with
-//! `‖T·s_i − t_j‖ < overlap_radius` (0.45 m).
+//! transformed into the target frame) and the correspondences `[i, j]` with
+//! `‖T·s_i − t_j‖ ≤ overlap_radius` (0.45 m): Predator's `get_correspondences` is the same
+//! Open3D radius search as FCGF's `get_matching_indices`, so they come from
+//! [`crate::positive_pairs`].
 //!
 //! **Circle loss.** Correspondences closer than `pos_radius − 0.001` are kept (at most
 //! `max_points`, drawn without replacement); with `a` their source and `b` their target points
@@ -142,7 +144,7 @@ fn check_inputs(
     tgt_feats: &Tensor,
     src: &[[f32; 3]],
     tgt: &[[f32; 3]],
-    correspondences: &[(u32, u32)],
+    correspondences: &[[u32; 2]],
 ) -> Result<()> {
     let (ns, cs) = src_feats.dims2()?;
     let (nt, ct) = tgt_feats.dims2()?;
@@ -157,9 +159,9 @@ fn check_inputs(
             "need one feature row per point and the same width on both sides",
         ));
     }
-    if let Some(&(i, j)) = correspondences
+    if let Some(&[i, j]) = correspondences
         .iter()
-        .find(|&&(i, j)| i as usize >= ns || j as usize >= nt)
+        .find(|&&[i, j]| i as usize >= ns || j as usize >= nt)
     {
         return Err(Error::invalid(
             "correspondence",
@@ -198,16 +200,16 @@ pub fn circle_loss<R: Rng + ?Sized>(
     tgt_feats: &Tensor,
     src_aligned: &[[f32; 3]],
     tgt: &[[f32; 3]],
-    correspondences: &[(u32, u32)],
+    correspondences: &[[u32; 2]],
     config: &CircleConfig,
     rng: &mut R,
 ) -> Result<Option<CircleOutput>> {
     config.validate()?;
     check_inputs(src_feats, tgt_feats, src_aligned, tgt, correspondences)?;
-    let mut kept: Vec<(u32, u32)> = correspondences
+    let mut kept: Vec<[u32; 2]> = correspondences
         .iter()
         .copied()
-        .filter(|&(i, j)| {
+        .filter(|&[i, j]| {
             dist(src_aligned[i as usize], tgt[j as usize]) < config.pos_radius - 0.001
         })
         .collect();
@@ -221,8 +223,8 @@ pub fn circle_loss<R: Rng + ?Sized>(
     }
     let dev = src_feats.device();
     let dt = src_feats.dtype();
-    let si: Vec<u32> = kept.iter().map(|c| c.0).collect();
-    let ti: Vec<u32> = kept.iter().map(|c| c.1).collect();
+    let si: Vec<u32> = kept.iter().map(|c| c[0]).collect();
+    let ti: Vec<u32> = kept.iter().map(|c| c[1]).collect();
     let mut coords = vec![0f32; p * p];
     for (a, &i) in si.iter().enumerate() {
         for (b, &j) in ti.iter().enumerate() {
@@ -312,39 +314,6 @@ pub fn circle_loss<R: Rng + ?Sized>(
     }))
 }
 
-/// Predator's ground-truth correspondences (`datasets/kitti.py`, `get_correspondences`): every
-/// pair `(i, j)` with `‖T·s_i − t_j‖ < radius` (the overlap radius, 0.45 m), from the source
-/// points already in the target frame; sorted by source, then by distance, then by index.
-pub fn correspondences_within(
-    src_aligned: &[[f32; 3]],
-    tgt: &[[f32; 3]],
-    radius: f32,
-) -> Result<Vec<(u32, u32)>> {
-    if !(radius.is_finite() && radius > 0.0) {
-        return Err(Error::invalid(
-            "overlap radius",
-            radius,
-            "must be a positive finite length [m]",
-        ));
-    }
-    if tgt.is_empty() || src_aligned.is_empty() {
-        return Ok(Vec::new());
-    }
-    let tree = apr_cloud::KdTree::new(tgt)
-        .map_err(|e| Error::invalid("target points", e, "cannot be indexed"))?;
-    let r2 = radius * radius;
-    Ok(tree
-        .within_batch(src_aligned, radius)
-        .into_iter()
-        .enumerate()
-        .flat_map(|(i, v)| {
-            v.into_iter()
-                .filter(move |n| n.distance_sq < r2)
-                .map(move |n| (i as u32, n.index))
-        })
-        .collect())
-}
-
 /// A class-balanced binary cross-entropy and the classification it implies.
 #[derive(Debug, Clone)]
 pub struct BalancedBce {
@@ -418,9 +387,9 @@ pub fn balanced_bce(logits: &Tensor, labels: &[f32]) -> Result<Option<BalancedBc
 }
 
 /// The overlap points of each side: sorted unique indices appearing in the correspondences.
-fn overlap_points(correspondences: &[(u32, u32)]) -> (Vec<u32>, Vec<u32>) {
-    let mut s: Vec<u32> = correspondences.iter().map(|c| c.0).collect();
-    let mut t: Vec<u32> = correspondences.iter().map(|c| c.1).collect();
+fn overlap_points(correspondences: &[[u32; 2]]) -> (Vec<u32>, Vec<u32>) {
+    let mut s: Vec<u32> = correspondences.iter().map(|c| c[0]).collect();
+    let mut t: Vec<u32> = correspondences.iter().map(|c| c[1]).collect();
     s.sort_unstable();
     s.dedup();
     t.sort_unstable();
@@ -436,7 +405,7 @@ fn overlap_points(correspondences: &[(u32, u32)]) -> (Vec<u32>, Vec<u32>) {
 pub fn overlap_loss(
     overlap_logits: &Tensor,
     num_src: usize,
-    correspondences: &[(u32, u32)],
+    correspondences: &[[u32; 2]],
 ) -> Result<Option<BalancedBce>> {
     let n = overlap_logits.dims1()?;
     if num_src > n {
@@ -468,7 +437,7 @@ pub fn matchability_loss(
     tgt_feats: &Tensor,
     src_aligned: &[[f32; 3]],
     tgt: &[[f32; 3]],
-    correspondences: &[(u32, u32)],
+    correspondences: &[[u32; 2]],
     config: &CircleConfig,
 ) -> Result<Option<BalancedBce>> {
     config.validate()?;

@@ -29,7 +29,7 @@ fn the_circle_loss_of_a_hand_computed_pair() {
         ft.as_tensor(),
         &src,
         &tgt,
-        &[(0, 0), (1, 1)],
+        &[[0, 0], [1, 1]],
         &CircleConfig::default(),
         &mut ChaCha8Rng::seed_from_u64(0),
     )
@@ -59,7 +59,7 @@ fn the_circle_loss_selects_and_caps_and_knows_when_it_is_undefined() {
     let src: Vec<[f32; 3]> = (0..n).map(|i| [i as f32, 0.0, 0.0]).collect();
     let mut tgt = src.clone();
     tgt[5][1] = 0.3; // 0.3 m off: past pos_radius − 0.001, not selected
-    let corr: Vec<(u32, u32)> = (0..n as u32).map(|i| (i, i)).collect();
+    let corr: Vec<[u32; 2]> = (0..n as u32).map(|i| [i, i]).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let rows: Vec<[f64; 2]> = (0..n).map(|i| unit(i as f64 * 0.37)).collect();
     let fs = feats(&rows);
@@ -98,7 +98,7 @@ fn the_circle_loss_selects_and_caps_and_knows_when_it_is_undefined() {
             ft.as_tensor(),
             &src,
             &tgt,
-            &[(5, 5)],
+            &[[5, 5]],
             &cfg,
             &mut rng
         )
@@ -125,7 +125,7 @@ fn the_circle_loss_selects_and_caps_and_knows_when_it_is_undefined() {
         ft.as_tensor(),
         &src,
         &tgt,
-        &[(0, n as u32)],
+        &[[0, n as u32]],
         &cfg,
         &mut rng,
     )
@@ -194,7 +194,7 @@ fn the_balanced_cross_entropy_of_hand_computed_logits() {
 fn overlap_labels_mark_every_corresponding_point() {
     // Source 2 points, target 3; correspondences (0,1), (0,2): labels 1 0 | 0 1 1, ρ = 3/5.
     let x = Tensor::new(&[0.5f64, -1.0, 0.2, 1.5, -0.3], &Device::Cpu).unwrap();
-    let got = overlap_loss(&x, 2, &[(0, 1), (0, 2)]).unwrap().unwrap();
+    let got = overlap_loss(&x, 2, &[[0, 1], [0, 2]]).unwrap().unwrap();
     let want = balanced_bce(&x, &[1.0, 0.0, 0.0, 1.0, 1.0])
         .unwrap()
         .unwrap();
@@ -203,7 +203,7 @@ fn overlap_labels_mark_every_corresponding_point() {
         want.loss.to_scalar().unwrap(),
     );
     assert_eq!(a, b);
-    assert!(overlap_loss(&x, 2, &[(0, 3)]).is_err());
+    assert!(overlap_loss(&x, 2, &[[0, 3]]).is_err());
     assert!(overlap_loss(&x, 6, &[]).is_err());
 }
 
@@ -223,7 +223,7 @@ fn matchability_labels_follow_the_descriptor_nearest_neighbour() {
         ft.as_tensor(),
         &src,
         &tgt,
-        &[(0, 0), (1, 1)],
+        &[[0, 0], [1, 1]],
         &cfg,
     )
     .unwrap()
@@ -243,23 +243,4 @@ fn matchability_labels_follow_the_descriptor_nearest_neighbour() {
             .unwrap()
             .is_none()
     );
-}
-
-#[test]
-fn correspondences_are_every_pair_strictly_within_the_radius() {
-    let src = [[0.0f32, 0.0, 0.0], [5.0, 0.0, 0.0], [9.0, 0.0, 0.0]];
-    let tgt = [
-        [0.2f32, 0.0, 0.0],
-        [0.0, 0.4, 0.0],
-        [0.0, 0.45, 0.0],
-        [5.3, 0.0, 0.0],
-    ];
-    // Source 0 meets target 0 (0.2 m) and 1 (0.4 m), not 2 (exactly 0.45 m); source 1 meets
-    // target 3; source 2 nothing.
-    assert_eq!(
-        correspondences_within(&src, &tgt, 0.45).unwrap(),
-        vec![(0, 0), (0, 1), (1, 3)]
-    );
-    assert!(correspondences_within(&src, &[], 0.45).unwrap().is_empty());
-    assert!(correspondences_within(&src, &tgt, 0.0).is_err());
 }
