@@ -62,29 +62,53 @@ pub const CANDLE_FREE: &[&str] = &[
     "apr-aggregate",
 ];
 
+/// Per workspace package of `metadata` (the JSON of `cargo metadata --no-deps`): its name, the
+/// workspace crates it depends on normally (dev and build dependencies left out), and its normal
+/// dependencies whose names start with `candle`.
+fn normal_edges(metadata: &serde_json::Value) -> Vec<(String, Vec<String>, Vec<String>)> {
+    let packages = metadata["packages"].as_array().cloned().unwrap_or_default();
+    let members: Vec<&str> = packages.iter().filter_map(|p| p["name"].as_str()).collect();
+    packages
+        .iter()
+        .map(|p| {
+            let normal: Vec<&str> = p["dependencies"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter(|d| d["kind"].is_null())
+                .filter_map(|d| d["name"].as_str())
+                .collect();
+            (
+                p["name"].as_str().unwrap_or("?").to_string(),
+                normal
+                    .iter()
+                    .filter(|d| members.contains(d))
+                    .map(|d| d.to_string())
+                    .collect(),
+                normal
+                    .iter()
+                    .filter(|d| d.starts_with("candle"))
+                    .map(|d| d.to_string())
+                    .collect(),
+            )
+        })
+        .collect()
+}
+
 /// Violations of the layering in `metadata` (the JSON of `cargo metadata --no-deps`).
 pub fn layering_problems(metadata: &serde_json::Value) -> Vec<String> {
     let mut problems = Vec::new();
-    let packages = metadata["packages"].as_array().cloned().unwrap_or_default();
-    let members: Vec<String> = packages
-        .iter()
-        .filter_map(|p| p["name"].as_str().map(String::from))
-        .collect();
-    for p in &packages {
-        let name = p["name"].as_str().unwrap_or("?");
-        for d in p["dependencies"].as_array().into_iter().flatten() {
-            let dep = d["name"].as_str().unwrap_or("?");
-            let normal = d["kind"].is_null();
-            if !normal {
-                continue;
-            }
-            if members.iter().any(|m| m == dep) && !ALLOWED_EDGES.contains(&(name, dep)) {
+    for (name, deps, candle) in normal_edges(metadata) {
+        for dep in &deps {
+            if !ALLOWED_EDGES.contains(&(name.as_str(), dep.as_str())) {
                 problems.push(format!(
                     "layering: {name} depends on {dep}, an edge not in tidy::ALLOWED_EDGES (and \
                      not drawn in docs/ARCHITECTURE.md)"
                 ));
             }
-            if CANDLE_FREE.contains(&name) && dep.starts_with("candle") {
+        }
+        if CANDLE_FREE.contains(&name.as_str()) {
+            for dep in &candle {
                 problems.push(format!(
                     "layering: {name} depends on {dep}; the geometry crates stay free of candle"
                 ));
@@ -127,31 +151,10 @@ pub fn drawn_layers(architecture: &str) -> Vec<(String, Vec<String>, bool)> {
 /// candle column and the crates' actual candle dependencies).
 pub fn drawing_problems(architecture: &str, metadata: &serde_json::Value) -> Vec<String> {
     let mut problems = Vec::new();
-    let packages = metadata["packages"].as_array().cloned().unwrap_or_default();
-    let members: Vec<String> = packages
-        .iter()
-        .filter_map(|p| p["name"].as_str().map(String::from))
-        .collect();
     let drawn = drawn_layers(architecture);
-    for p in &packages {
-        let name = p["name"].as_str().unwrap_or("?");
-        let normal = |d: &&serde_json::Value| d["kind"].is_null();
-        let mut actual: Vec<String> = p["dependencies"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter(normal)
-            .filter_map(|d| d["name"].as_str())
-            .filter(|d| members.iter().any(|m| m == d))
-            .map(String::from)
-            .collect();
-        let candle = p["dependencies"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter(normal)
-            .any(|d| d["name"].as_str().is_some_and(|n| n.starts_with("candle")));
-        let Some((_, deps, drawn_candle)) = drawn.iter().find(|(n, _, _)| n == name) else {
+    for (name, mut actual, candle_deps) in normal_edges(metadata) {
+        let candle = !candle_deps.is_empty();
+        let Some((_, deps, drawn_candle)) = drawn.iter().find(|(n, _, _)| *n == name) else {
             problems.push(format!(
                 "docs/ARCHITECTURE.md: `{name}` has no row in the code map's layer table"
             ));
