@@ -455,19 +455,45 @@ fn settings_difference(saved: &serde_json::Value, now: &serde_json::Value) -> St
     }
     let text = |v: Option<&serde_json::Value>| v.and_then(|v| v.as_str()).unwrap_or("").to_string();
     let (was, is) = (text(saved.get("options")), text(o.get("options")));
-    // The options are `Args { name: value, name: value, … }`: compare field by field.
-    let fields = |s: &str| -> Vec<String> { s.split(", ").map(str::to_string).collect() };
-    let (was, is) = (fields(&was), fields(&is));
-    let bare = |f: &str| {
-        f.trim_start_matches("Args { ")
-            .trim_end_matches(" }")
-            .to_string()
-    };
+    let (was, is) = (debug_fields(&was), debug_fields(&is));
     match is.iter().zip(&was).find(|(a, b)| a != b) {
-        Some((a, b)) => format!("option `{}`, was `{}`", bare(a), bare(b)),
+        Some((a, b)) => format!("option `{a}`, was `{b}`"),
         None if differing.is_empty() => "a key is missing".into(),
         None => "`options` differs".into(),
     }
+}
+
+/// The fields of a struct's `Debug` text, `Name { a: 1, b: [2, 3], c: "x, y" }` →
+/// `["a: 1", "b: [2, 3]", "c: \"x, y\""]`: split at the commas outside brackets and strings.
+fn debug_fields(text: &str) -> Vec<String> {
+    let body = text
+        .find('{')
+        .and_then(|i| text.rfind('}').map(|j| &text[i + 1..j]))
+        .unwrap_or(text);
+    let (mut fields, mut field) = (Vec::new(), String::new());
+    let (mut depth, mut in_string, mut escaped) = (0i32, false, false);
+    for ch in body.chars() {
+        if in_string {
+            in_string = escaped || ch != '"';
+            escaped = !escaped && ch == '\\';
+        } else {
+            match ch {
+                '"' => in_string = true,
+                '(' | '[' | '{' => depth += 1,
+                ')' | ']' | '}' => depth -= 1,
+                ',' if depth == 0 => {
+                    fields.push(std::mem::take(&mut field).trim().to_string());
+                    continue;
+                }
+                _ => {}
+            }
+        }
+        field.push(ch);
+    }
+    if !field.trim().is_empty() {
+        fields.push(field.trim().to_string());
+    }
+    fields
 }
 
 pub(crate) fn read_log(
@@ -627,6 +653,20 @@ mod tests {
         assert_eq!(
             settings_difference(&saved, &now),
             "option `turn: Some(3)`, was `turn: None`"
+        );
+        // Lists and strings with commas inside stay one option each.
+        let saved =
+            json!({"options": r#"Args { estimator: [Ransac, Graph], out: "a, b", seed: 0 }"#});
+        let now =
+            json!({"options": r#"Args { estimator: [Ransac, Graph], out: "a, b", seed: 2 }"#});
+        assert_eq!(
+            settings_difference(&saved, &now),
+            "option `seed: 2`, was `seed: 0`"
+        );
+        let now = json!({"options": r#"Args { estimator: [Ransac], out: "a, b", seed: 0 }"#});
+        assert_eq!(
+            settings_difference(&saved, &now),
+            "option `estimator: [Ransac]`, was `estimator: [Ransac, Graph]`"
         );
     }
 }
