@@ -10,49 +10,17 @@
 //!
 //! `cargo bench -p apr-sparse --bench conv_ratios [-- ROUNDS]`.
 
-use std::path::PathBuf;
+mod common;
+
 use std::sync::Arc;
 use std::time::Instant;
 
 use apr_sparse::{CoordinateSet, KernelMap, kernels, sparse_conv};
 use candle_core::{Device, Tensor, Var};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
 
 const N_VOX: usize = 20_000;
 const C: usize = 64;
 const VOXEL: f32 = 0.25;
-
-fn voxels() -> Option<Vec<[i32; 4]>> {
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"))
-        .join("kitti-00/sequences/00/velodyne/000000.bin");
-    let cloud = apr_cloud::io::read_kitti_bin(&p).ok()?;
-    let q = apr_cloud::voxel::quantize(cloud.positions(), VOXEL).ok()?;
-    let mut v: Vec<([i32; 3], f64)> = q
-        .coords
-        .iter()
-        .map(|c| {
-            (
-                *c,
-                c.iter()
-                    .map(|&x| ((x as f64 + 0.5) * VOXEL as f64).powi(2))
-                    .sum::<f64>(),
-            )
-        })
-        .collect();
-    v.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let mut sel: Vec<[i32; 3]> = v.into_iter().take(N_VOX).map(|(c, _)| c).collect();
-    sel.sort();
-    Some(sel.into_iter().map(|c| [0, c[0], c[1], c[2]]).collect())
-}
-
-fn normal(seed: u64, n: usize, scale: f32) -> Vec<f32> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .map(|_| scale * <StandardNormal as Distribution<f32>>::sample(&StandardNormal, &mut rng))
-        .collect()
-}
 
 fn main() {
     apr_sparse::runtime::tune();
@@ -60,7 +28,7 @@ fn main() {
         .filter_map(|a| a.parse().ok())
         .next()
         .unwrap_or(15);
-    let Some(coords) = voxels() else {
+    let Some(coords) = common::nearest_voxels(N_VOX, VOXEL) else {
         println!("SKIP: ../shared/data/kitti-00 is absent");
         return;
     };
@@ -72,9 +40,9 @@ fn main() {
     let conv_flop = 2.0 * pairs as f64 * (C * C) as f64;
     let gemm_flop = 2.0 * (n * C * C) as f64;
     let dev = Device::Cpu;
-    let xs = normal(1, n * C, 1.0);
-    let ws = normal(2, 27 * C * C, 1.0 / ((27 * C) as f32).sqrt());
-    let gs = normal(3, n * C, 1.0);
+    let xs = common::normal(1, n * C, 1.0);
+    let ws = common::normal(2, 27 * C * C, 1.0 / ((27 * C) as f32).sqrt());
+    let gs = common::normal(3, n * C, 1.0);
     let x = Var::from_tensor(&Tensor::from_vec(xs.clone(), (n, C), &dev).unwrap()).unwrap();
     let w = Var::from_tensor(&Tensor::from_vec(ws.clone(), (27, C, C), &dev).unwrap()).unwrap();
     let g = Tensor::from_vec(gs.clone(), (n, C), &dev).unwrap();

@@ -12,6 +12,8 @@
 //! `cargo bench -p apr-sparse --bench kpconv`. Without `../shared/data` it says so and benches
 //! nothing.
 
+mod common;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -22,34 +24,18 @@ use apr_sparse::kpconv::{
 };
 use candle_core::{Device, Tensor, Var};
 use criterion::{Criterion, criterion_group, criterion_main};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
 
 const C: usize = 64;
 const GRID: f32 = 0.3;
 const RADIUS: f32 = 1.275;
 const EXTENT: f32 = 0.6;
 
-fn frame() -> Option<PathBuf> {
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"))
-        .join("kitti-00/sequences/00/velodyne/000000.bin");
-    p.is_file().then_some(p)
-}
-
-fn normal(seed: u64, n: usize, scale: f32) -> Vec<f32> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .map(|_| scale * <StandardNormal as Distribution<f32>>::sample(&StandardNormal, &mut rng))
-        .collect()
-}
-
 fn write(dir: &std::path::Path, name: &str, bytes: &[u8]) {
     std::fs::write(dir.join(name), bytes).expect("writing the peer's inputs");
 }
 
 fn bench(c: &mut Criterion) {
-    let Some(path) = frame() else {
+    let Some(path) = common::kitti_frame() else {
         eprintln!("kpconv bench: ../shared/data/kitti-00 is absent; nothing to bench");
         return;
     };
@@ -119,10 +105,12 @@ fn bench(c: &mut Criterion) {
 
     let dev = Device::Cpu;
     let x =
-        Var::from_tensor(&Tensor::from_vec(normal(1, n * C, 1.0), (n, C), &dev).unwrap()).unwrap();
-    let w =
-        Var::from_tensor(&Tensor::from_vec(normal(2, 15 * C * C, 0.05), (15, C, C), &dev).unwrap())
+        Var::from_tensor(&Tensor::from_vec(common::normal(1, n * C, 1.0), (n, C), &dev).unwrap())
             .unwrap();
+    let w = Var::from_tensor(
+        &Tensor::from_vec(common::normal(2, 15 * C * C, 0.05), (15, C, C), &dev).unwrap(),
+    )
+    .unwrap();
     let mut g = c.benchmark_group("kpconv_layer0");
     g.sample_size(10).measurement_time(Duration::from_secs(20));
     g.bench_function("geometry", |b| {

@@ -7,7 +7,8 @@
 //! `cargo bench -p apr-sparse --bench sparse_conv`. Without `../shared/data` it says so and
 //! benches nothing.
 
-use std::path::PathBuf;
+mod common;
+
 use std::time::Duration;
 
 use apr_sparse::{
@@ -15,51 +16,14 @@ use apr_sparse::{
 };
 use candle_core::{Device, Tensor, Var};
 use criterion::{Criterion, criterion_group, criterion_main};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
 
 const N_VOX: usize = 20_000;
 const C: usize = 64;
 const VOXEL: f32 = 0.25;
 
-fn frame() -> Option<PathBuf> {
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"))
-        .join("kitti-00/sequences/00/velodyne/000000.bin");
-    p.is_file().then_some(p)
-}
-
-/// The 20k voxels nearest the sensor, sorted lexicographically (as the peer script does).
-fn voxels() -> Option<Vec<[i32; 4]>> {
-    let cloud = apr_cloud::io::read_kitti_bin(&frame()?).ok()?;
-    let q = apr_cloud::voxel::quantize(cloud.positions(), VOXEL).ok()?;
-    let mut v: Vec<([i32; 3], f64)> = q
-        .coords
-        .iter()
-        .map(|c| {
-            let d: f64 = c
-                .iter()
-                .map(|&x| ((x as f64 + 0.5) * VOXEL as f64).powi(2))
-                .sum();
-            (*c, d.sqrt())
-        })
-        .collect();
-    v.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let mut sel: Vec<[i32; 3]> = v.into_iter().take(N_VOX).map(|(c, _)| c).collect();
-    sel.sort();
-    Some(sel.into_iter().map(|c| [0, c[0], c[1], c[2]]).collect())
-}
-
-fn normal(seed: u64, n: usize, scale: f32) -> Vec<f32> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .map(|_| scale * <StandardNormal as Distribution<f32>>::sample(&StandardNormal, &mut rng))
-        .collect()
-}
-
 fn gemm_routine(m: usize, n: usize, k: usize) -> impl FnMut() {
-    let a = normal(5, m * k, 1.0);
-    let b = normal(6, k * n, 1.0);
+    let a = common::normal(5, m * k, 1.0);
+    let b = common::normal(6, k * n, 1.0);
     let mut c = vec![0f32; m * n];
     move || unsafe {
         // SAFETY: a is m×k, b k×n, c m×n, all row-major and fully allocated.
@@ -89,7 +53,7 @@ fn gemm_routine(m: usize, n: usize, k: usize) -> impl FnMut() {
 
 fn benches(c: &mut Criterion) {
     apr_sparse::runtime::tune();
-    let Some(coords) = voxels() else {
+    let Some(coords) = common::nearest_voxels(N_VOX, VOXEL) else {
         println!("SKIP: ../shared/data/kitti-00 is absent; nothing to bench");
         return;
     };
@@ -109,19 +73,19 @@ fn benches(c: &mut Criterion) {
     );
     let dev = Device::Cpu;
     let x = Var::from_tensor(
-        &Tensor::from_vec(normal(1, set.len() * C, 1.0), (set.len(), C), &dev).unwrap(),
+        &Tensor::from_vec(common::normal(1, set.len() * C, 1.0), (set.len(), C), &dev).unwrap(),
     )
     .unwrap();
     let w = Var::from_tensor(
         &Tensor::from_vec(
-            normal(2, 27 * C * C, 1.0 / ((27 * C) as f32).sqrt()),
+            common::normal(2, 27 * C * C, 1.0 / ((27 * C) as f32).sqrt()),
             (27, C, C),
             &dev,
         )
         .unwrap(),
     )
     .unwrap();
-    let g = Tensor::from_vec(normal(3, set.len() * C, 1.0), (set.len(), C), &dev).unwrap();
+    let g = Tensor::from_vec(common::normal(3, set.len() * C, 1.0), (set.len(), C), &dev).unwrap();
 
     let mut group = c.benchmark_group("sparse_conv_3x3x3_64to64_20k");
     group

@@ -40,7 +40,6 @@
 mod blocks;
 mod gnn;
 
-
 use apr_sparse::kpconv::{Pyramid, PyramidConfig};
 use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};
