@@ -40,22 +40,25 @@ pub(crate) struct Linear {
 
 impl Linear {
     pub(crate) fn new(vb: VarBuilder<'_>, inp: usize, out: usize, bias: bool) -> Result<Linear> {
-        let b = 1.0 / (inp as f64).sqrt();
-        let u = Init::Uniform { lo: -b, up: b };
-        let weight = vb.get_with_hints((out, inp), "weight", u)?;
-        let bias = if bias {
-            Some(vb.get_with_hints(out, "bias", u)?)
-        } else {
-            None
-        };
-        Ok(Linear { weight, bias })
+        Linear::with_bias(vb, inp, out, bias.then_some(Linear::uniform(inp)))
     }
 
     /// A linear map whose bias starts at zero (SuperGlue's last MLP layer).
     pub(crate) fn zero_bias(vb: VarBuilder<'_>, inp: usize, out: usize) -> Result<Linear> {
+        Linear::with_bias(vb, inp, out, Some(Init::Const(0.0)))
+    }
+
+    /// PyTorch's default initialisation of `nn.Linear(inp, ·)`.
+    fn uniform(inp: usize) -> Init {
         let b = 1.0 / (inp as f64).sqrt();
-        let weight = vb.get_with_hints((out, inp), "weight", Init::Uniform { lo: -b, up: b })?;
-        let bias = Some(vb.get_with_hints(out, "bias", Init::Const(0.0))?);
+        Init::Uniform { lo: -b, up: b }
+    }
+
+    fn with_bias(vb: VarBuilder<'_>, inp: usize, out: usize, bias: Option<Init>) -> Result<Linear> {
+        let weight = vb.get_with_hints((out, inp), "weight", Linear::uniform(inp))?;
+        let bias = bias
+            .map(|init| vb.get_with_hints(out, "bias", init))
+            .transpose()?;
         Ok(Linear { weight, bias })
     }
 
