@@ -32,6 +32,10 @@ pub enum OffsetMode {
     /// No final activation: offsets of either sign (FCGF_APR's symmetric U-Net, whose last layer
     /// is a plain convolution).
     Signed,
+    /// The last `Linear` followed by a ReLU and a `BatchNorm1d`, like every hidden layer:
+    /// Predator_APR's MLP, whose "last layer" branch is unreachable (quirk 5 of
+    /// docs/REFERENCES.md). Offsets of either sign, normalised per cloud. Asymmetric only.
+    ReluBatchNorm,
 }
 
 /// The point of a voxel its `φ` offsets are added to (APR paper §4.2 "Fusion").
@@ -222,6 +226,14 @@ impl DecoderConfig {
                         "symmetric.channels/tr_channels",
                         format!("{:?}/{:?}", s.channels, s.tr_channels),
                         "must be positive",
+                    ));
+                }
+                if s.offsets == OffsetMode::ReluBatchNorm {
+                    return Err(Error::config(
+                        "symmetric.offsets",
+                        "relu_batch_norm",
+                        "the final batch norm is the asymmetric MLP's (Predator_APR); the U-Net \
+                         takes non_negative or signed",
                     ));
                 }
                 if s.conv1_kernel_size.is_multiple_of(2) {

@@ -197,6 +197,57 @@ impl Decoder {
             .collect()
     }
 
+    /// Decodes one cloud given as dense per-point features (Predator+APR(a): the asymmetric MLP
+    /// on a KPFCNN's layer-0 features) and fuses the offsets `Δ = unit·b` with the given
+    /// per-point `anchors` (Predator_APR: the layer-0 points, `unit` = 1 m). Batch-norm
+    /// statistics are this cloud's. The symmetric decoder needs a sparse tensor and is refused.
+    ///
+    /// # Shapes
+    /// * `features`: `[N, in_channels]` (`N ≥ 2` when `train`); `anchors`: `N` points
+    /// * result: `offsets`, `points` `[N·φ, 3]`, `batch_index` 0, `rows` `0..N`
+    pub fn reconstruct_points(
+        &self,
+        features: &Tensor,
+        anchors: &[[f32; 3]],
+        unit: f64,
+        train: bool,
+    ) -> Result<Reconstruction> {
+        let Net::Asymmetric(mlp) = &self.net else {
+            return Err(Error::invalid(
+                "decoder architecture",
+                "symmetric",
+                "dense per-point features take the asymmetric decoder",
+            ));
+        };
+        if !(unit > 0.0 && unit.is_finite()) {
+            return Err(Error::invalid(
+                "offset unit",
+                unit,
+                "must be a positive length [m]",
+            ));
+        }
+        let n = anchors.len();
+        if features.dims() != [n, self.in_channels] || n == 0 {
+            return Err(Error::shape(
+                "decoder input features",
+                format!("[{n} ≥ 1, {}]", self.in_channels),
+                features.dims(),
+            ));
+        }
+        let out = mlp.forward(features, train)?;
+        let flat: Vec<f32> = anchors.iter().flatten().copied().collect();
+        let a = Tensor::from_vec(flat, (n, 3), features.device())?.to_dtype(features.dtype())?;
+        let offsets = (out * unit)?;
+        let points = fuse(&a, &offsets)?;
+        let m = n * self.config.point_generation_ratio;
+        Ok(Reconstruction {
+            batch_index: 0,
+            rows: (0..n as u32).collect(),
+            offsets: offsets.reshape((m, 3))?,
+            points,
+        })
+    }
+
     fn check_input(&self, x: &SparseTensor) -> Result<()> {
         if x.tensor_stride() != 1 {
             return Err(Error::invalid(
@@ -239,7 +290,7 @@ fn symmetric_output(
     let out = unet.forward(x, train)?.features().clone();
     Ok(match offsets {
         OffsetMode::NonNegative => out.relu()?,
-        OffsetMode::Signed => out,
+        OffsetMode::Signed | OffsetMode::ReluBatchNorm => out,
     })
 }
 

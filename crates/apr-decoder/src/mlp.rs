@@ -97,6 +97,8 @@ struct Hidden {
 pub struct MlpDecoder {
     hidden: Vec<Hidden>,
     last: Linear,
+    /// The batch norm after the last layer ([`OffsetMode::ReluBatchNorm`]).
+    last_norm: Option<BatchNorm>,
     offsets: OffsetMode,
     in_channels: usize,
 }
@@ -122,9 +124,16 @@ impl MlpDecoder {
             });
             width = h;
         }
+        let last_norm = match config.offsets {
+            OffsetMode::ReluBatchNorm => {
+                Some(BatchNorm::new(num_outputs, bn, vb.pp("final_norm"))?)
+            }
+            _ => None,
+        };
         Ok(MlpDecoder {
             hidden,
             last: Linear::new(width, num_outputs, vb.pp("final"))?,
+            last_norm,
             offsets: config.offsets,
             in_channels,
         })
@@ -144,7 +153,11 @@ impl MlpDecoder {
             n += Linear::num_parameters(width, h) + 2 * h;
             width = h;
         }
-        n + Linear::num_parameters(width, num_outputs)
+        let last_norm = match config.offsets {
+            OffsetMode::ReluBatchNorm => 2 * num_outputs,
+            _ => 0,
+        };
+        n + Linear::num_parameters(width, num_outputs) + last_norm
     }
 
     /// The network output of one point cloud: offsets in voxel units. Batch-norm statistics
@@ -167,9 +180,13 @@ impl MlpDecoder {
             h = layer.norm.forward_features(&h, train)?;
         }
         let activation = match self.offsets {
-            OffsetMode::NonNegative => Activation::Relu,
+            OffsetMode::NonNegative | OffsetMode::ReluBatchNorm => Activation::Relu,
             OffsetMode::Signed => Activation::Identity,
         };
-        self.last.forward_with(&h, activation)
+        let out = self.last.forward_with(&h, activation)?;
+        match &self.last_norm {
+            Some(norm) => Ok(norm.forward_features(&out, train)?),
+            None => Ok(out),
+        }
     }
 }

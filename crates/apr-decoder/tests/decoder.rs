@@ -317,3 +317,49 @@ fn symmetric_decoder_path_gradients_match_finite_differences() {
     let err = decoder_path_gradient_error(&small_symmetric(), 24, 12);
     assert!(err < 1e-5, "gradient error {err}");
 }
+
+#[test]
+fn predator_apr_decoder_adds_metre_offsets_to_the_given_points() {
+    // Predator_APR's MLP (quirk 5: the last layer also ends in ReLU → BatchNorm) on dense
+    // features, fused with the layer-0 points themselves.
+    let mut c = DecoderConfig::default();
+    c.asymmetric.offsets = OffsetMode::ReluBatchNorm;
+    c.asymmetric.bn_momentum = 0.02;
+    let (d, vm) = build(&c, 32, DType::F64, 3);
+    // 32 → 512 → 256 → 12, each with BN, the last BN included (2·12 more than GenerativeMLP_98).
+    let plain = MlpDecoder::num_parameters(&AsymmetricConfig::default(), 32, 12);
+    assert_eq!(d.num_parameters(), plain + 24);
+    assert_eq!(num_trainable_parameters(&vm), d.num_parameters());
+    let mut r = rng(5);
+    let n = 40;
+    let feats = uniform(&mut r, n, 32, -1.0, 1.0);
+    let anchors: Vec<[f32; 3]> = (0..n).map(|i| [i as f32, -(i as f32), 2.0]).collect();
+    let rec = d.reconstruct_points(&feats, &anchors, 1.0, true).unwrap();
+    assert_eq!(rec.points.dims(), [n * 4, 3]);
+    let pts = rows3(&rec.points);
+    let off = rows3(&rec.offsets);
+    let mut negative = 0;
+    for (k, (p, o)) in pts.iter().zip(&off).enumerate() {
+        let a = anchors[k / 4];
+        for ax in 0..3 {
+            assert!((p[ax] - (f64::from(a[ax]) + o[ax])).abs() < 1e-5);
+            negative += usize::from(o[ax] < 0.0);
+        }
+    }
+    // Batch-normalised in training: offsets of both signs, zero mean per output channel.
+    assert!(negative > 0);
+    let out = rec.offsets.reshape((n, 12)).unwrap();
+    let mean = rows3(&out.mean_keepdim(0).unwrap());
+    assert!(mean[0].iter().all(|m| m.abs() < 1e-6), "{mean:?}");
+    // Wrong shapes and the symmetric decoder are errors.
+    assert!(
+        d.reconstruct_points(&feats, &anchors[1..], 1.0, true)
+            .is_err()
+    );
+    assert!(d.reconstruct_points(&feats, &anchors, 0.0, true).is_err());
+    let mut s = small_symmetric();
+    s.symmetric.offsets = OffsetMode::ReluBatchNorm;
+    assert!(s.validate().is_err());
+    let (sym, _) = build(&small_symmetric(), 32, DType::F64, 3);
+    assert!(sym.reconstruct_points(&feats, &anchors, 1.0, true).is_err());
+}

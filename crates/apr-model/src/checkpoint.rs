@@ -9,7 +9,9 @@
 //! * metadata (the safetensors header's string map): `apr.format`, `apr.kind` (`training` or
 //!   `weights`), `apr.config` (the resolved experiment config as TOML), `apr.state` (the
 //!   [`TrainingState`] as JSON: stage, epoch, step, counters, best metric). The random streams
-//!   need no state of their own: they are functions of these counters ([`crate::rng`]).
+//!   need no state of their own: they are functions of these counters ([`crate::rng`]);
+//!   `apr.neighbor_limits` (Predator only: the calibrated neighbour limits of the input
+//!   pyramid's layers as a JSON list, part of the model like its weights).
 //!
 //! A save goes to a temporary file in the same folder, is flushed to disk (`fsync`), renamed
 //! over the old file and the folder is synced, so a crash at any point leaves either the old
@@ -45,6 +47,9 @@ pub const SLOT_ADAM_STEP: &str = "adam_step";
 /// Every slot a checkpoint may hold, whatever the kind.
 pub const SLOTS: [&str; 4] = [SLOT_MOMENTUM, SLOT_EXP_AVG, SLOT_EXP_AVG_SQ, SLOT_ADAM_STEP];
 
+/// The metadata key of a Predator model's neighbour limits.
+pub const NEIGHBOR_LIMITS_KEY: &str = "apr.neighbor_limits";
+
 /// The value of `apr.format`.
 pub const FORMAT: &str = "apr-train checkpoint v1";
 
@@ -76,6 +81,10 @@ pub struct TrainingState {
     pub initial_validation_done: bool,
     /// Whether every stage is done.
     pub finished: bool,
+    /// Predator: whether the matchability loss is on (switched after each validation by
+    /// `predator.saliency_recall_threshold`).
+    #[serde(default)]
+    pub saliency_on: bool,
     /// Sums over the current epoch's steps so far (an epoch resumed mid-way reports the
     /// same means as an uninterrupted one).
     pub epoch_sums: EpochSums,
@@ -175,17 +184,25 @@ pub struct Checkpoint {
     config: ExperimentConfig,
     config_text: String,
     state: Option<TrainingState>,
+    neighbor_limits: Option<Vec<usize>>,
     model: BTreeMap<String, Tensor>,
     optimiser: BTreeMap<String, Tensor>,
 }
 
-/// The metadata map of a checkpoint of `kind` (module docs).
+/// The metadata map of a checkpoint of `kind` (module docs); `neighbor_limits` for a Predator
+/// model.
 pub fn metadata(
     kind: Kind,
     config: &ExperimentConfig,
     state: Option<&TrainingState>,
+    neighbor_limits: Option<&[usize]>,
 ) -> Result<HashMap<String, String>> {
     let mut m = HashMap::new();
+    if let Some(l) = neighbor_limits {
+        let json = serde_json::to_string(l)
+            .map_err(|e| Error::checkpoint("<encoding>", format!("neighbour limits: {e}")))?;
+        m.insert(NEIGHBOR_LIMITS_KEY.to_string(), json);
+    }
     m.insert("apr.format".to_string(), FORMAT.to_string());
     m.insert("apr.kind".to_string(), kind.name().to_string());
     m.insert("apr.config".to_string(), config.to_toml_string()?);
@@ -237,6 +254,13 @@ impl Checkpoint {
             ),
             None => None,
         };
+        let neighbor_limits = match meta.get(NEIGHBOR_LIMITS_KEY) {
+            Some(s) => Some(
+                serde_json::from_str::<Vec<usize>>(s)
+                    .map_err(|e| bad(format!("metadata {NEIGHBOR_LIMITS_KEY}: {e}")))?,
+            ),
+            None => None,
+        };
         if kind == Kind::Training && state.is_none() {
             return Err(bad("a training checkpoint without `apr.state`".to_string()));
         }
@@ -279,6 +303,7 @@ impl Checkpoint {
             config,
             config_text,
             state,
+            neighbor_limits,
             model,
             optimiser,
         })
@@ -307,6 +332,11 @@ impl Checkpoint {
     /// The encoder's configuration.
     pub fn encoder_config(&self) -> &FcgfConfig {
         &self.config.model.encoder
+    }
+
+    /// The calibrated neighbour limits of a Predator model, one per pyramid layer.
+    pub fn neighbor_limits(&self) -> Option<&[usize]> {
+        self.neighbor_limits.as_deref()
     }
 
     /// The training state (training checkpoints).

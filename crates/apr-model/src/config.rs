@@ -5,12 +5,13 @@
 //! name = "fcgf-apr-a-kitti"
 //! seed = 0
 //! [data]            # where pairs come from, voxelization, APC, augmentation
-//! [model]           # method (FCGF or FCGF+APR) and the FCGF encoder
+//! [model]           # method (FCGF, FCGF+APR, Predator, Predator+APR) and the encoder
 //! [decoder]         # APR's decoder (read when model.method = "apr")
 //! [loss]            # hardest-contrastive loss, λ1 (Chamfer), λ2 (offset L2)
 //! [optimiser]       # SGD, PyTorch semantics, exponential learning-rate decay
 //! [schedule]        # batch size, the stages (pretrain / finetune), checkpoints
 //! [evaluation]      # validation: feature-match recall
+//! [predator]        # Predator's losses, augmentation, calibration (read for Predator methods)
 //! ```
 //!
 //! Every section rejects unknown keys and defaults to the paper's FCGF+APR(a) KITTI setting
@@ -23,11 +24,13 @@ use std::path::PathBuf;
 
 use apr_aggregate::AggregateConfig;
 use apr_backbone::FcgfConfig;
+use apr_backbone::predator::PredatorConfig;
 use apr_data::{PoseSource, StartFrame, Step};
 use apr_decoder::{DecoderConfig, LossConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::augment::AugmentationConfig;
+use crate::predator::PredatorSettings;
 use crate::{Error, Result};
 
 /// What is trained.
@@ -39,6 +42,37 @@ pub enum Method {
     /// FCGF+APR: the encoder, the decoder of `[decoder]` and `L = L_ML + λ1·L_CD + λ2·L_L2`
     /// against each key frame's aggregated point cloud (paper §4.2–§4.3).
     Apr,
+    /// Predator (KPFCNN of `model.predator`) with its circle, overlap and matchability losses
+    /// (`[predator]`), one pair per forward pass.
+    Predator,
+    /// Predator+APR(a): Predator and the asymmetric decoder of `[decoder]` on its layer-0
+    /// descriptors, `L = L_Predator + λ1·L_CD + λ2·L_L2` (paper §5, Predator_APR).
+    PredatorApr,
+}
+
+/// Which encoder a [`Method`] trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backbone {
+    /// FCGF's sparse-convolution U-Net (`model.encoder`).
+    Fcgf,
+    /// Predator's KPConv network (`model.predator`).
+    Predator,
+}
+
+impl Method {
+    /// The encoder the method trains.
+    pub fn backbone(self) -> Backbone {
+        match self {
+            Method::Fcgf | Method::Apr => Backbone::Fcgf,
+            Method::Predator | Method::PredatorApr => Backbone::Predator,
+        }
+    }
+
+    /// Whether the decoder and the reconstruction loss are trained.
+    pub fn is_apr(self) -> bool {
+        matches!(self, Method::Apr | Method::PredatorApr)
+    }
 }
 
 /// The whole experiment; see the module docs.
@@ -65,6 +99,8 @@ pub struct ExperimentConfig {
     pub schedule: ScheduleConfig,
     /// Validation.
     pub evaluation: EvaluationConfig,
+    /// Predator's training and inference settings (read by the Predator methods).
+    pub predator: PredatorSettings,
 }
 
 impl Default for ExperimentConfig {
@@ -81,6 +117,7 @@ impl Default for ExperimentConfig {
             optimiser: OptimiserConfig::default(),
             schedule: ScheduleConfig::default(),
             evaluation: EvaluationConfig::default(),
+            predator: PredatorSettings::default(),
         }
     }
 }
@@ -93,7 +130,11 @@ pub struct ModelConfig {
     pub method: Method,
     /// The FCGF encoder (`apr_backbone::FcgfConfig`; its input must be 1 channel, the
     /// constant-one features of FCGF's KITTI loader; docs/REFERENCES.md, the voxelization row).
+    /// Read by the FCGF methods.
     pub encoder: FcgfConfig,
+    /// The Predator network (`apr_backbone::predator::PredatorConfig`; default the reference's
+    /// KITTI network). Read by the Predator methods.
+    pub predator: PredatorConfig,
 }
 
 impl Default for ModelConfig {
@@ -105,6 +146,7 @@ impl Default for ModelConfig {
         ModelConfig {
             method: Method::Apr,
             encoder: FcgfConfig::default(),
+            predator: PredatorConfig::default(),
         }
     }
 }
@@ -445,7 +487,20 @@ impl ExperimentConfig {
 
     /// Whether the decoder and the reconstruction loss are trained.
     pub fn is_apr(&self) -> bool {
-        self.model.method == Method::Apr
+        self.model.method.is_apr()
+    }
+
+    /// The encoder the method trains.
+    pub fn backbone(&self) -> Backbone {
+        self.model.method.backbone()
+    }
+
+    /// Descriptor dimension of the trained encoder.
+    pub fn descriptor_dim(&self) -> usize {
+        match self.backbone() {
+            Backbone::Fcgf => self.model.encoder.out_channels,
+            Backbone::Predator => self.model.predator.final_channels,
+        }
     }
 
     /// Checks every field the run reads; the first problem is returned, naming its key.
@@ -458,14 +513,47 @@ impl ExperimentConfig {
             ));
         }
         self.validate_data()?;
-        let enc = &self.model.encoder;
-        enc.validate()?;
-        if enc.in_channels != 1 {
-            return Err(Error::config(
-                "model.encoder.in_channels",
-                enc.in_channels,
-                "the training loop feeds FCGF's one constant-one feature channel",
-            ));
+        match self.backbone() {
+            Backbone::Fcgf => {
+                let enc = &self.model.encoder;
+                enc.validate()?;
+                if enc.in_channels != 1 {
+                    return Err(Error::config(
+                        "model.encoder.in_channels",
+                        enc.in_channels,
+                        "the training loop feeds FCGF's one constant-one feature channel",
+                    ));
+                }
+            }
+            Backbone::Predator => {
+                let p = &self.model.predator;
+                p.validate().map_err(|e| match e {
+                    apr_backbone::Error::Config {
+                        field,
+                        value,
+                        reason,
+                    } => Error::config(format!("model.predator.{field}"), value, reason),
+                    other => other.into(),
+                })?;
+                if p.in_channels != 1 {
+                    return Err(Error::config(
+                        "model.predator.in_channels",
+                        p.in_channels,
+                        "the training loop feeds Predator's one constant-one feature channel",
+                    ));
+                }
+                self.predator.validate()?;
+                if self.is_apr()
+                    && self.decoder.architecture != apr_decoder::Architecture::Asymmetric
+                {
+                    return Err(Error::config(
+                        "decoder.architecture",
+                        "symmetric",
+                        "Predator+APR takes the asymmetric decoder (Predator_APR's symmetric \
+                         KPFCNN decoder does not run; method-spec §5.6)",
+                    ));
+                }
+            }
         }
         if self.is_apr() {
             self.decoder.validate()?;

@@ -49,13 +49,14 @@ pub mod checkpoint;
 pub mod config;
 pub mod eval;
 pub mod features;
+pub mod predator;
 pub mod preprocess;
 pub mod rng;
 
 pub use augment::{AugmentationConfig, RotationAxis};
 pub use checkpoint::{Checkpoint, EpochSums, TrainingState};
 pub use config::{
-    DataConfig, EvaluationConfig, ExperimentConfig, LrSchedule, Method, ModelConfig,
+    Backbone, DataConfig, EvaluationConfig, ExperimentConfig, LrSchedule, Method, ModelConfig,
     OptimiserConfig, OptimiserKind, PairSelectionConfig, ScheduleConfig, StageConfig, StageInit,
 };
 pub use error::{Error, Result};

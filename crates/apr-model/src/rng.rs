@@ -23,6 +23,9 @@ pub enum Purpose {
     Validation = 5,
     /// The point sampling and RANSAC of one evaluation pair: (sequence hash, t0, t1, role).
     Evaluation = 6,
+    /// Predator's neighbour calibration: the order of the pairs, then each pair's
+    /// augmentation (pair position).
+    Calibration = 7,
 }
 
 fn splitmix64(mut z: u64) -> u64 {

@@ -52,6 +52,7 @@ fn bench(c: &mut Criterion) {
         max_range: None,
         positive_radius: config.positive_radius(),
         augmentation: config.data.augmentation.clone(),
+        predator: None,
     };
     let source = SampleSource::new(
         sources,

@@ -26,7 +26,10 @@ pub fn training_bytes(
         .map(|(n, v)| (format!("model.{n}"), v.as_tensor().clone()))
         .collect();
     tensors.extend(optimiser.state_tensors()?);
-    encode(&tensors, metadata(Kind::Training, config, Some(state))?)
+    encode(
+        &tensors,
+        metadata(Kind::Training, config, Some(state), model.neighbor_limits())?,
+    )
 }
 
 /// Saves a training checkpoint atomically.
@@ -49,6 +52,9 @@ pub fn save_encoder(path: &Path, config: &ExperimentConfig, model: &Model) -> Re
         .filter(|(n, _)| n.starts_with("encoder."))
         .map(|(n, v)| (format!("model.{n}"), v.as_tensor().clone()))
         .collect();
-    let bytes = encode(&tensors, metadata(Kind::Weights, config, None)?)?;
+    let bytes = encode(
+        &tensors,
+        metadata(Kind::Weights, config, None, model.neighbor_limits())?,
+    )?;
     Ok(write_atomic_with(path, |w| w.write_all(&bytes))?)
 }

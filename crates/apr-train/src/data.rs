@@ -19,6 +19,17 @@
 //! 5. positives: every (source voxel, target voxel) within `1.5·v·s` after `M`
 //!    (`apr_decoder::positive_pairs`);
 //! 6. the input features: ones, jittered.
+//!
+//! A Predator sample ([`prepare_predator_sample`]; Predator `datasets/kitti.py` and
+//! `collate_fn_descriptor`) takes instead:
+//! 1. each key frame's layer-0 points, the range cut then the centroids of the first grid
+//!    ([`apr_model::predator::layer0_points`]), and the APCs cut the same way;
+//! 2. the correspondences on these **raw** points: every (source, target) pair closer than
+//!    `predator.overlap_radius` after the ground truth;
+//! 3. the network input: copies of the points with Predator's augmentation (noise, one cloud
+//!    rotated, a common scale, a shift each; training only), stacked into the input pyramid
+//!    cut to the calibrated neighbour limits; the APCs follow the augmentation when
+//!    `predator.decoder_frame = "input"`.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -28,7 +39,10 @@ use apr_cloud::{PointCloud, Pose};
 use apr_data::PairList;
 use rand_chacha::ChaCha8Rng;
 
+use apr_backbone::predator::PredatorConfig;
+use apr_model::predator::{DecoderFrame, PredatorSettings, layer0_points};
 use apr_model::preprocess::{range_cut, voxelize};
+use apr_sparse::kpconv::Pyramid;
 
 use crate::augment::AugmentationConfig;
 use crate::{Error, Result};
@@ -188,8 +202,36 @@ pub struct Sample {
     pub target_from_source: Pose,
     /// The radius of the positives \[m\] (scaled with the pair).
     pub positive_radius: f32,
-    /// Positive voxel pairs `(source row, target row)`.
+    /// Positive voxel pairs `(source row, target row)` (Predator: the correspondences of the
+    /// raw layer-0 points).
     pub positives: Vec<[u32; 2]>,
+    /// Predator's network input; `None` for FCGF samples and for Predator pairs with an empty
+    /// scan (those are left out of their batch).
+    pub predator: Option<Box<PredatorInput>>,
+}
+
+/// What Predator's network takes of a sample (the losses read the raw points of
+/// [`Sample::source`] and [`Sample::target`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredatorInput {
+    /// The input pyramid of the augmented layer-0 points, source first.
+    pub pyramid: Pyramid,
+    /// The augmented layer-0 points of the source, row-aligned with the raw ones \[m\].
+    pub source_points: Vec<[f32; 3]>,
+    /// The same for the target \[m\].
+    pub target_points: Vec<[f32; 3]>,
+}
+
+/// The Predator part of [`SampleOptions`].
+#[derive(Debug, Clone)]
+pub struct PredatorSampleOptions {
+    /// The network (its first grid and pyramid).
+    pub network: PredatorConfig,
+    /// The `[predator]` settings (overlap radius, augmentation, decoder frame).
+    pub settings: PredatorSettings,
+    /// The calibrated neighbour limits; `None` cuts nothing beyond the calibration's histogram
+    /// size (used while calibrating).
+    pub limits: Option<Vec<usize>>,
 }
 
 /// Which augmentation a sample gets.
@@ -214,6 +256,8 @@ pub struct SampleOptions {
     pub positive_radius: f32,
     /// The augmentation.
     pub augmentation: AugmentationConfig,
+    /// Predator samples instead of FCGF ones, when set.
+    pub predator: Option<PredatorSampleOptions>,
 }
 
 fn moved(points: &mut [[f32; 3]], pose: &Pose, scale: f32) {
@@ -310,6 +354,92 @@ pub fn prepare_sample(
         target_from_source: m,
         positive_radius: radius,
         positives,
+        predator: None,
+    })
+}
+
+/// Builds a Predator sample from clouds in memory (module docs, the Predator steps). `apcs`
+/// and `target_from_source` as [`prepare_sample`]; `rng` must be given for
+/// [`AugmentMode::Train`] (the other modes leave the input as it is).
+#[allow(clippy::too_many_arguments)]
+pub fn prepare_predator_sample(
+    pair: PairRef,
+    source: &PointCloud,
+    target: &PointCloud,
+    apcs: Option<(&PointCloud, &PointCloud)>,
+    target_from_source: &Pose,
+    max_range: Option<f32>,
+    options: &PredatorSampleOptions,
+    mode: AugmentMode,
+    rng: Option<&mut ChaCha8Rng>,
+) -> Result<Sample> {
+    let grid = options.network.first_subsampling;
+    let settings = &options.settings;
+    let p0 = layer0_points(source, grid, max_range)?;
+    let p1 = layer0_points(target, grid, max_range)?;
+    let mut a = apcs.map(|(a0, a1)| {
+        (
+            range_cut(a0.positions(), max_range),
+            range_cut(a1.positions(), max_range),
+        )
+    });
+    let frame = |points: Vec<[f32; 3]>, apc: Option<Vec<[f32; 3]>>| FrameSample {
+        coords: Vec::new(),
+        features: vec![1.0; points.len()],
+        points,
+        apc,
+    };
+    let m = *target_from_source;
+    if p0.is_empty() || p1.is_empty() {
+        let (apc0, apc1) = a.map_or((None, None), |(x, y)| (Some(x), Some(y)));
+        return Ok(Sample {
+            pair,
+            source: frame(p0, apc0),
+            target: frame(p1, apc1),
+            target_from_source: m,
+            positive_radius: settings.overlap_radius,
+            positives: Vec::new(),
+            predator: None,
+        });
+    }
+    let positives = apr_decoder::positive_pairs(&p0, &p1, &m, settings.overlap_radius)?;
+    let (mut s_in, mut t_in) = (p0.clone(), p1.clone());
+    let aug = match (mode, rng) {
+        (AugmentMode::Train, Some(rng)) => settings.augmentation.draw(&mut s_in, &mut t_in, rng),
+        (AugmentMode::Train, None) => {
+            return Err(Error::config(
+                "augmentation",
+                "train",
+                "an augmented Predator sample needs the pair's random stream",
+            ));
+        }
+        _ => apr_model::predator::PairAugmentation::identity(),
+    };
+    if settings.decoder_frame == DecoderFrame::Input
+        && let Some((a0, a1)) = a.as_mut()
+    {
+        aug.apply_source(a0);
+        aug.apply_target(a1);
+    }
+    let pyramid = apr_model::features::predator_pyramid(
+        &s_in,
+        &t_in,
+        &options.network,
+        options.limits.as_deref(),
+    )?;
+    let (apc0, apc1) = a.map_or((None, None), |(x, y)| (Some(x), Some(y)));
+    Ok(Sample {
+        pair,
+        source: frame(p0, apc0),
+        target: frame(p1, apc1),
+        target_from_source: m,
+        positive_radius: settings.overlap_radius,
+        positives,
+        predator: Some(Box::new(PredatorInput {
+            pyramid,
+            source_points: s_in,
+            target_points: t_in,
+        })),
     })
 }
 
@@ -360,6 +490,13 @@ impl SampleSource {
     /// The options.
     pub fn options(&self) -> &SampleOptions {
         &self.options
+    }
+
+    /// Sets the neighbour limits of Predator's pyramids (after the calibration).
+    pub fn set_neighbor_limits(&mut self, limits: Option<Vec<usize>>) {
+        if let Some(p) = self.options.predator.as_mut() {
+            p.limits = limits;
+        }
     }
 
     fn sample_error(&self, pair: PairRef, reason: impl std::fmt::Display) -> Error {
@@ -435,6 +572,19 @@ impl SampleSource {
             None => None,
         };
         let m = src.pose(pair.t1).inverse() * src.pose(pair.t0);
+        if let Some(p) = &self.options.predator {
+            return prepare_predator_sample(
+                pair,
+                &k0,
+                &k1,
+                apcs.as_ref().map(|(a, b)| (a.as_ref(), b.as_ref())),
+                &m,
+                self.options.max_range,
+                p,
+                mode,
+                rng,
+            );
+        }
         prepare_sample(
             pair,
             &k0,
@@ -473,6 +623,7 @@ mod tests {
             max_range: None,
             positive_radius: 0.45,
             augmentation: AugmentationConfig::default(),
+            predator: None,
         }
     }
 

@@ -43,14 +43,16 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{self, Checkpoint, EpochSums, TrainingState};
 use crate::config::{ExperimentConfig, StageInit};
 use crate::data::{
-    AugmentMode, PairRef, Sample, SampleOptions, SampleSource, TrainingData, distill_pairs,
-    pairs_from_list,
+    AugmentMode, PairRef, PredatorSampleOptions, Sample, SampleOptions, SampleSource, TrainingData,
+    distill_pairs, pairs_from_list,
 };
-use crate::model::Model;
+use crate::model::{Model, PredatorLossValues};
 use crate::optim::{Optimiser, StepPosition, learning_rate};
 use crate::rng::{Purpose, stream};
 use crate::validate::{ValidationSummary, hit_ratio};
 use crate::{Error, Result};
+use apr_model::Backbone;
+use apr_sparse::kpconv::NeighborCalibration;
 
 /// Why a step did not update the weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -90,6 +92,9 @@ pub struct StepOutcome {
     pub num_positive: usize,
     /// Hardest negatives kept per side.
     pub num_negative: [usize; 2],
+    /// Predator's loss terms (the contrastive fields are then NaN and 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predator: Option<PredatorLossValues>,
     /// L2 norm of all gradients \[1\].
     pub grad_norm: f64,
     /// Why the weights were not updated, if they were not.
@@ -116,6 +121,7 @@ pub fn train_step<R: Rng + ?Sized>(
         negative_loss: f64::NAN,
         num_positive: 0,
         num_negative: [0, 0],
+        predator: None,
         grad_norm: f64::NAN,
         skipped: None,
         timing: StepTiming::default(),
@@ -126,15 +132,21 @@ pub fn train_step<R: Rng + ?Sized>(
     }
     let t = Instant::now();
     let snapshot = model.snapshot_running_stats()?;
-    let loss = model.batch_loss(samples, &config.loss, rng)?;
+    let loss = model.batch_loss(samples, config, rng)?;
     let values = loss.total.values()?;
     let scalar = |t: &Tensor| -> Result<f64> {
         Ok(t.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?)
     };
-    out.positive_loss = scalar(&loss.contrastive.positive)?;
-    out.negative_loss = scalar(&loss.contrastive.negative)?;
-    out.num_positive = loss.contrastive.num_positive;
-    out.num_negative = loss.contrastive.num_negative;
+    if let Some(c) = &loss.contrastive {
+        out.positive_loss = scalar(&c.positive)?;
+        out.negative_loss = scalar(&c.negative)?;
+        out.num_positive = c.num_positive;
+        out.num_negative = c.num_negative;
+    }
+    if let Some(p) = loss.predator {
+        out.num_positive = p.num_correspondences.round() as usize;
+        out.predator = Some(p);
+    }
     out.loss = Some(values);
     out.timing.forward = t.elapsed().as_secs_f64();
     if !values.total.is_finite() {
@@ -339,17 +351,26 @@ impl Trainer {
     ) -> Result<Trainer> {
         config.validate()?;
         let device = Device::Cpu;
-        let model = Model::new(&config, &device)?;
+        let mut model = Model::new(&config, &device)?;
         if let Some(path) = &config.schedule.init_weights {
             let ck = Checkpoint::read(path)?;
             ck.load_vars(&model.named_vars(), false)?;
+            if config.backbone() == Backbone::Predator {
+                model.set_neighbor_limits(ck.neighbor_limits().map(<[usize]>::to_vec));
+            }
             tracing::info!(path = %path.display(), "initial weights loaded");
         }
+        let predator = (config.backbone() == Backbone::Predator).then(|| PredatorSampleOptions {
+            network: config.model.predator.clone(),
+            settings: config.predator.clone(),
+            limits: None,
+        });
         let options = SampleOptions {
             voxel_size: config.data.voxel_size,
             max_range: config.data.max_range,
             positive_radius: config.positive_radius(),
             augmentation: config.data.augmentation.clone(),
+            predator,
         };
         let train_list = data
             .train_pairs
@@ -373,6 +394,10 @@ impl Trainer {
         if let Some(dir) = &checkpoint_dir {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
+        let mut train = train;
+        let mut val = val;
+        train.set_neighbor_limits(model.neighbor_limits().map(<[usize]>::to_vec));
+        val.set_neighbor_limits(model.neighbor_limits().map(<[usize]>::to_vec));
         Ok(Trainer {
             optimiser: Optimiser::new(&config.optimiser),
             config,
@@ -415,6 +440,13 @@ impl Trainer {
         ck.load_vars(&t.model.named_vars(), true)?;
         t.optimiser
             .set_state(&ck.optimiser_state(&t.model.trainable_vars())?)?;
+        if t.config.backbone() == Backbone::Predator {
+            let limits = ck.neighbor_limits().map(<[usize]>::to_vec).ok_or_else(|| {
+                Error::checkpoint(checkpoint, "a Predator run without `apr.neighbor_limits`")
+            })?;
+            t.set_neighbor_limits(limits);
+        }
+        t.model.set_saliency_on(state.saliency_on);
         t.state = state;
         tracing::info!(
             path = %checkpoint.display(),
@@ -429,6 +461,58 @@ impl Trainer {
     /// The config.
     pub fn config(&self) -> &ExperimentConfig {
         &self.config
+    }
+
+    fn set_neighbor_limits(&mut self, limits: Vec<usize>) {
+        self.train.set_neighbor_limits(Some(limits.clone()));
+        self.val.set_neighbor_limits(Some(limits.clone()));
+        self.model.set_neighbor_limits(Some(limits));
+    }
+
+    /// Predator's `calibrate_neighbors` on the current stage's training pairs (module docs of
+    /// `apr_model::predator`): pairs in a seeded order, augmented as in training, until every
+    /// layer has counted more than `min_samples` points (or `max_pairs` pairs were read).
+    fn calibrate(&mut self) -> Result<Vec<usize>> {
+        let c = self.config.predator.calibration.clone();
+        let layers = self.config.model.predator.num_layers;
+        let size = NeighborCalibration::histogram_size(c.deform_radius);
+        let mut options = self.train.options().clone();
+        if let Some(p) = options.predator.as_mut() {
+            p.limits = Some(vec![size; layers]);
+        }
+        let source = SampleSource::new(self.train.sources().to_vec(), options, None, None, 0);
+        let mut order = self
+            .pairs
+            .as_ref()
+            .expect("stage pairs are set")
+            .train
+            .clone();
+        order.shuffle(&mut stream(self.config.seed, Purpose::Calibration, &[]));
+        let mut cal = NeighborCalibration::new(layers, size);
+        let mut read = 0;
+        for (k, &pair) in order.iter().take(c.max_pairs).enumerate() {
+            let mut rng = stream(self.config.seed, Purpose::Calibration, &[k as u64]);
+            let s = source.sample(pair, AugmentMode::Train, Some(&mut rng))?;
+            read += 1;
+            if let Some(input) = &s.predator {
+                cal.add(&input.pyramid)?;
+            }
+            if cal.min_samples() > c.min_samples {
+                break;
+            }
+        }
+        let limits: Vec<usize> = cal
+            .limits(c.keep_ratio)
+            .into_iter()
+            .map(|l| l.max(1))
+            .collect();
+        tracing::info!(
+            ?limits,
+            pairs = read,
+            samples = cal.min_samples(),
+            "neighbour limits calibrated"
+        );
+        Ok(limits)
     }
 
     /// The model.
@@ -512,13 +596,40 @@ impl Trainer {
             AugmentMode::None
         };
         let mut hits = Vec::with_capacity(pairs.len());
+        let mut circle_recalls = Vec::new();
         for (k, &pair) in pairs.iter().enumerate() {
             let key = [stage as u64, k as u64];
             let mut aug = stream(self.config.seed, Purpose::Validation, &[key[0], key[1], 0]);
             let s = self.val.sample(pair, mode, Some(&mut aug))?;
-            let f0 = self.model.describe(&s.source.coords, &s.source.features)?;
-            let f1 = self.model.describe(&s.target.coords, &s.target.features)?;
             let mut rng = stream(self.config.seed, Purpose::Validation, &[key[0], key[1], 1]);
+            let (f0, f1) = if self.config.backbone() == Backbone::Predator {
+                if s.predator.is_none() {
+                    // An empty scan: no descriptor, no hit.
+                    hits.push(0.0);
+                    circle_recalls.push(0.0);
+                    continue;
+                }
+                let (fs, ft, _) = self.model.predator_pair(&s)?;
+                let mut aligned = s.source.points.clone();
+                apr_cloud::transform_points(&mut aligned, &s.target_from_source);
+                let mut sub = stream(self.config.seed, Purpose::Validation, &[key[0], key[1], 2]);
+                let c = apr_decoder::circle_loss(
+                    &fs,
+                    &ft,
+                    &aligned,
+                    &s.target.points,
+                    &s.positives,
+                    &self.config.predator.circle,
+                    &mut sub,
+                )?;
+                circle_recalls.push(c.map_or(0.0, |c| c.recall));
+                (fs, ft)
+            } else {
+                (
+                    self.model.describe(&s.source.coords, &s.source.features)?,
+                    self.model.describe(&s.target.coords, &s.target.features)?,
+                )
+            };
             hits.push(hit_ratio(
                 &s.source.points,
                 &f0,
@@ -529,7 +640,12 @@ impl Trainer {
                 &mut rng,
             )?);
         }
-        Ok(ValidationSummary::from_hit_ratios(&hits, eval))
+        let mut summary = ValidationSummary::from_hit_ratios(&hits, eval);
+        if self.config.backbone() == Backbone::Predator {
+            let n = circle_recalls.len().max(1) as f64;
+            summary.circle_recall = Some(circle_recalls.iter().sum::<f64>() / n);
+        }
+        Ok(summary)
     }
 
     fn validate_stage(&self, obs: &mut dyn Observer) -> Result<Option<ValidationSummary>> {
@@ -611,8 +727,10 @@ impl Trainer {
             .collect::<Result<_>>()?;
         let min_pos = self.config.data.min_positive_pairs;
         let apr = self.config.is_apr();
+        let predator = self.config.backbone() == Backbone::Predator;
         let (usable, dropped): (Vec<Sample>, Vec<Sample>) = samples.into_iter().partition(|s| {
             s.positives.len() >= min_pos
+                && (!predator || s.predator.is_some())
                 && (!apr
                     || (s.source.apc.as_ref().is_some_and(|a| !a.is_empty())
                         && s.target.apc.as_ref().is_some_and(|a| !a.is_empty())))
@@ -661,6 +779,12 @@ impl Trainer {
         while !self.state.finished {
             let stage = self.state.stage;
             self.stage_pairs(stage)?;
+            if self.config.backbone() == Backbone::Predator
+                && self.model.neighbor_limits().is_none()
+            {
+                let limits = self.calibrate()?;
+                self.set_neighbor_limits(limits);
+            }
             let st = self.config.schedule.stages[stage].clone();
             let b = self.config.schedule.batch_size;
             let (num_train, num_val) = {
@@ -727,6 +851,11 @@ impl Trainer {
                 self.state.epoch += 1;
                 self.state.step_in_epoch = 0;
                 let validation = self.validate_stage(observer)?;
+                if let Some(r) = validation.as_ref().and_then(|v| v.circle_recall) {
+                    let on = r > self.config.predator.saliency_recall_threshold;
+                    self.state.saliency_on = on;
+                    self.model.set_saliency_on(on);
+                }
                 let is_best = validation.as_ref().is_some_and(|v| {
                     self.state
                         .best_metric

@@ -32,6 +32,10 @@ pub struct ValidationSummary {
     pub feature_match_recall: f64,
     /// Mean hit ratio over the pairs \[1\].
     pub mean_hit_ratio: f64,
+    /// Predator: the mean over the pairs of the circle loss's feature-match recall (the
+    /// reference's validation `recall`, which switches the matchability loss) \[1\].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub circle_recall: Option<f64>,
 }
 
 impl ValidationSummary {
@@ -54,6 +58,7 @@ impl ValidationSummary {
             } else {
                 hit_ratios.iter().sum::<f64>() / n as f64
             },
+            circle_recall: None,
         }
     }
 }

@@ -445,8 +445,8 @@ impl Predator {
         }
         let d = c.final_channels;
         let features = normalize_rows(&x.narrow(1, 0, d)?)?;
-        let overlap_logits = x.narrow(1, d, 1)?.squeeze(D::Minus1)?;
-        let saliency_logits = x.narrow(1, d + 1, 1)?.squeeze(D::Minus1)?;
+        let overlap_logits = x.narrow(1, d, 1)?.squeeze(D::Minus1)?.contiguous()?;
+        let saliency_logits = x.narrow(1, d + 1, 1)?.squeeze(D::Minus1)?.contiguous()?;
         Ok(PredatorOutput {
             features,
             overlap_logits,

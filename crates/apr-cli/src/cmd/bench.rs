@@ -181,11 +181,19 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         (Some(s), Some(t)) => Some((read(s)?, read(t)?)),
         _ => None,
     };
-    let options = SampleOptions {
+    let predator = (config.backbone() == apr_model::Backbone::Predator).then(|| {
+        apr_train::data::PredatorSampleOptions {
+            network: config.model.predator.clone(),
+            settings: config.predator.clone(),
+            limits: None,
+        }
+    });
+    let mut options = SampleOptions {
         voxel_size: config.data.voxel_size,
         max_range: config.data.max_range,
         positive_radius: config.positive_radius(),
         augmentation: config.data.augmentation.clone(),
+        predator,
     };
     let pair = PairRef {
         sequence: 0,
@@ -193,6 +201,40 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         t1: 1,
     };
     let apr = config.is_apr();
+    // Predator: the neighbour limits calibrated on this pair alone (training calibrates on
+    // its training pairs), so the timed pyramid is cut as a trained model's would be.
+    let limits = match options.predator.as_mut() {
+        Some(p) => {
+            let cal = &config.predator.calibration;
+            let size = apr_sparse::kpconv::NeighborCalibration::histogram_size(cal.deform_radius);
+            let layers = p.network.num_layers;
+            p.limits = Some(vec![size; layers]);
+            let s = apr_train::data::prepare_predator_sample(
+                pair,
+                &source,
+                &target,
+                None,
+                &gt,
+                config.data.max_range,
+                p,
+                AugmentMode::None,
+                None,
+            )?;
+            let input = s
+                .predator
+                .context("a scan has no point left after the range cut and the grid")?;
+            let mut hist = apr_sparse::kpconv::NeighborCalibration::new(layers, size);
+            hist.add(&input.pyramid)?;
+            let limits: Vec<usize> = hist
+                .limits(cal.keep_ratio)
+                .into_iter()
+                .map(|l| l.max(1))
+                .collect();
+            p.limits = Some(limits.clone());
+            Some(limits)
+        }
+        None => None,
+    };
     let draw = |i: u64| -> anyhow::Result<(apr_train::Sample, Duration)> {
         let mut r = rng::stream(config.seed, rng::Purpose::Augment, &[i]);
         let t = Instant::now();
@@ -204,19 +246,33 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         } else {
             None
         };
-        let s = prepare_sample(
-            pair,
-            &source,
-            &target,
-            apc_refs,
-            &gt,
-            &options,
-            AugmentMode::Train,
-            Some(&mut r),
-        )?;
+        let s = match &options.predator {
+            Some(p) => apr_train::data::prepare_predator_sample(
+                pair,
+                &source,
+                &target,
+                apc_refs,
+                &gt,
+                config.data.max_range,
+                p,
+                AugmentMode::Train,
+                Some(&mut r),
+            )?,
+            None => prepare_sample(
+                pair,
+                &source,
+                &target,
+                apc_refs,
+                &gt,
+                &options,
+                AugmentMode::Train,
+                Some(&mut r),
+            )?,
+        };
         Ok((s, t.elapsed()))
     };
-    let model = Model::new(&config, &Device::Cpu)?;
+    let mut model = Model::new(&config, &Device::Cpu)?;
+    model.set_neighbor_limits(limits.clone());
     let mut opt = Optimiser::new(&config.optimiser);
     // The peak rate of the first stage (after any warm-up).
     let lr = config.optimiser.learning_rate;
@@ -235,8 +291,8 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         )?;
         if i == 0 {
             first = Some((
-                s.source.coords.len(),
-                s.target.coords.len(),
+                s.source.points.len(),
+                s.target.points.len(),
                 s.positives.len(),
             ));
             continue; // warm-up
@@ -257,13 +313,21 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         }
     }
     let (ns, nt, np) = first.expect("one warm-up step ran");
+    let (enc_params, _) = model.num_parameters();
+    let grid = match config.backbone() {
+        apr_model::Backbone::Fcgf => config.data.voxel_size,
+        apr_model::Backbone::Predator => config.model.predator.first_subsampling,
+    };
+    if let Some(l) = &limits {
+        println!("neighbour limits (calibrated on this pair): {l:?}");
+    }
     println!(
         "{} + {}: {ns} + {nt} voxels at {} m, {np} positive pairs; {:?} ({} encoder parameters){}; {} threads; {} repeats",
         a.source.display(),
         a.target.display(),
-        config.data.voxel_size,
+        grid,
         config.model.method,
-        config.model.encoder.num_parameters(),
+        enc_params,
         match (apr, apcs.is_some()) {
             (true, true) => " + decoder, APCs from files",
             (true, false) => " + decoder, each key frame as its own APC",

@@ -487,7 +487,9 @@ pub fn matchability_loss(
         .copied()
         .chain(t.iter().map(|&j| n as u32 + j))
         .collect();
-    let picked = saliency_logits.index_select(&Tensor::from_slice(&rows, rows.len(), dev)?, 0)?;
+    let picked = saliency_logits
+        .contiguous()?
+        .index_select(&Tensor::from_slice(&rows, rows.len(), dev)?, 0)?;
     balanced_bce(&picked, &labels)
 }
 

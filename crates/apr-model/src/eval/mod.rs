@@ -138,10 +138,25 @@ pub struct Described {
     pub dim: usize,
     /// Unit normals of the voxel points, when the method computed them (FPFH).
     pub normals: Option<Vec<[f32; 3]>>,
+    /// Predator: the points registration uses are drawn by score ([`ScoredSampling`]).
+    pub scored: Option<ScoredSampling>,
     /// Points of the raw scan.
     pub num_input_points: usize,
     /// Wall time of voxelization and description \[s\].
     pub seconds: f64,
+}
+
+/// Predator's sampling of the points of a described scan (`KITTITester`): when the scan has
+/// more than `num_points`, that many are drawn without replacement with probability ∝ the
+/// point's overlap × matchability score. Should fewer points than that have a positive score
+/// (where the reference's `np.random.choice` raises and the pair is lost), every positive one
+/// is kept and the rest are drawn uniformly among the others.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScoredSampling {
+    /// Overlap × matchability of each point \[1\].
+    pub scores: Vec<f32>,
+    /// Points kept at most \[points\] (`predator.num_sample_points`, 5000).
+    pub num_points: usize,
 }
 
 impl EvalMethod {
@@ -184,6 +199,37 @@ impl EvalMethod {
         Ok(d)
     }
 
+    /// Whether the method describes a scan against the other scan of its pair (Predator):
+    /// [`EvalMethod::describe_pair`] then, and no descriptor is reused across pairs.
+    pub fn describes_pairs(&self) -> bool {
+        matches!(&self.kind, MethodKind::Encoder(e) if e.describes_pairs())
+    }
+
+    /// Describes both scans of a pair; each [`Described::seconds`] is half the pair's time.
+    pub fn describe_pair(
+        &self,
+        source: &PointCloud,
+        target: &PointCloud,
+    ) -> Result<(Described, Described)> {
+        let MethodKind::Encoder(enc) = &self.kind else {
+            return Ok((self.describe(source)?, self.describe(target)?));
+        };
+        let t = Instant::now();
+        let (fs, ft) = enc.pair_features(source, target)?;
+        let half = t.elapsed().as_secs_f64() / 2.0;
+        let num_points = enc.config().predator.num_sample_points;
+        let wrap = |f: crate::features::ScanFeatures, n: usize| Described {
+            points: f.points,
+            features: f.features,
+            dim: f.dim,
+            normals: None,
+            scored: f.scores.map(|scores| ScoredSampling { scores, num_points }),
+            num_input_points: n,
+            seconds: half,
+        };
+        Ok((wrap(fs, source.len()), wrap(ft, target.len())))
+    }
+
     /// Voxelizes and describes `cloud` (module docs, step 1).
     pub fn describe(&self, cloud: &PointCloud) -> Result<Described> {
         let t = Instant::now();
@@ -195,6 +241,7 @@ impl EvalMethod {
                     features: f.features,
                     dim: f.dim,
                     normals: None,
+                    scored: None,
                     num_input_points: cloud.len(),
                     seconds: 0.0,
                 }
@@ -218,6 +265,7 @@ impl EvalMethod {
                     features,
                     dim: apr_register::FPFH_DIM,
                     normals: Some(normals),
+                    scored: None,
                     num_input_points: cloud.len(),
                     seconds: 0.0,
                 }
@@ -739,10 +787,10 @@ pub fn register_described(
     let mut truth_ratio = None;
     let mut run = || -> Result<PairRegistration> {
         let pick = |d: &Described, role: u64| -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
-            match cfg.sample_points {
-                Some(n) if !d.points.is_empty() => {
-                    sample_described(d, n, pair_key(cfg.sample_seed, pair, role))
-                }
+            let seed = pair_key(cfg.sample_seed, pair, role);
+            match (&d.scored, cfg.sample_points) {
+                (Some(sc), _) => sample_scored(d, sc, seed),
+                (None, Some(n)) if !d.points.is_empty() => sample_described(d, n, seed),
                 _ => Ok((d.points.clone(), d.features.clone())),
             }
         };
@@ -913,16 +961,56 @@ pub fn register_searched(
     }
 }
 
+/// The points of `d` and their rows of features at `idx`.
+fn rows_of(d: &Described, idx: &[usize]) -> (Vec<[f32; 3]>, Vec<f32>) {
+    let points = idx.iter().map(|&i| d.points[i]).collect();
+    let mut features = Vec::with_capacity(idx.len() * d.dim);
+    for &i in idx {
+        features.extend_from_slice(&d.features[i * d.dim..(i + 1) * d.dim]);
+    }
+    (points, features)
+}
+
+/// [`ScoredSampling`] of `d` with `seed`.
+fn sample_scored(
+    d: &Described,
+    sc: &ScoredSampling,
+    seed: u64,
+) -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
+    let n = d.points.len();
+    if sc.scores.len() != n {
+        return Err(Error::config(
+            "scores",
+            sc.scores.len(),
+            format!("need one score per described point ({n})"),
+        ));
+    }
+    if n <= sc.num_points {
+        return Ok((d.points.clone(), d.features.clone()));
+    }
+    let positive = sc.scores.iter().filter(|&&w| w > 0.0).count();
+    let idx = if positive >= sc.num_points {
+        apr_register::sample_weighted(&sc.scores, sc.num_points, seed)?
+    } else {
+        let mut idx: Vec<usize> = (0..n).filter(|&i| sc.scores[i] > 0.0).collect();
+        let rest: Vec<usize> = (0..n).filter(|&i| sc.scores[i] <= 0.0).collect();
+        let more = apr_cloud::random_indices(
+            rest.len(),
+            sc.num_points - positive,
+            apr_cloud::Sampling::WithoutReplacement,
+            seed,
+        )?;
+        idx.extend(more.into_iter().map(|k| rest[k]));
+        idx
+    };
+    Ok(rows_of(d, &idx))
+}
+
 /// `num` voxels of `d` drawn by [`apr_register::sample_uniform`] with `seed`: their points and
 /// their rows of features.
 fn sample_described(d: &Described, num: usize, seed: u64) -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
     let idx = apr_register::sample_uniform(d.points.len(), num, seed)?;
-    let points = idx.iter().map(|&i| d.points[i]).collect();
-    let mut features = Vec::with_capacity(idx.len() * d.dim);
-    for &i in &idx {
-        features.extend_from_slice(&d.features[i * d.dim..(i + 1) * d.dim]);
-    }
-    Ok((points, features))
+    Ok(rows_of(d, &idx))
 }
 
 /// Mutual nearest neighbours in feature space between `num` sampled voxels of `source`
@@ -960,8 +1048,7 @@ pub fn register_pair(
     cfg: &EvalConfig,
 ) -> Result<(Described, Described, PairRegistration)> {
     cfg.validate()?;
-    let s = method.describe(source)?;
-    let t = method.describe(target)?;
+    let (s, t) = method.describe_pair(source, target)?;
     let pair = Pair {
         sequence: String::new(),
         t0: 0,
@@ -1158,35 +1245,86 @@ pub fn evaluate_from(
                     let mut frames_described = 0;
                     let mut got: Vec<std::result::Result<Arc<Described>, (PairStatus, String)>> =
                         Vec::with_capacity(2);
-                    for key in &keys {
-                        if let Some(d) = described[m].get(key) {
-                            got.push(d.clone().map_err(|e| (PairStatus::FeaturesFailed, e)));
-                            continue;
-                        }
-                        let cloud = frames
-                            .entry(key.clone())
-                            .or_insert_with(|| {
-                                load_frame(source, key, cfg.source_keep_fraction, cfg.sample_seed)
-                            })
-                            .clone();
-                        let d = match cloud {
-                            Err(e) => Err((
-                                PairStatus::LoadFailed,
-                                format!("frame {} of sequence {}: {e}", key.1, key.0),
-                            )),
-                            Ok(c) => {
-                                let d = method.describe(&c).map(Arc::new).map_err(|e| {
-                                    format!("descriptors of frame {} of {}: {e}", key.1, key.0)
+                    if method.describes_pairs() {
+                        let mut clouds = Vec::with_capacity(2);
+                        for key in &keys {
+                            let c = frames
+                                .entry(key.clone())
+                                .or_insert_with(|| {
+                                    load_frame(
+                                        source,
+                                        key,
+                                        cfg.source_keep_fraction,
+                                        cfg.sample_seed,
+                                    )
+                                })
+                                .clone()
+                                .map_err(|e| {
+                                    (
+                                        PairStatus::LoadFailed,
+                                        format!("frame {} of sequence {}: {e}", key.1, key.0),
+                                    )
                                 });
-                                if let Ok(d) = &d {
-                                    features_s += d.seconds;
-                                    frames_described += 1;
-                                }
-                                described[m].insert(key.clone(), d.clone());
-                                d.map_err(|e| (PairStatus::FeaturesFailed, e))
+                            clouds.push(c);
+                        }
+                        match (&clouds[0], &clouds[1]) {
+                            (Err(e), _) | (_, Err(e)) => {
+                                got.push(Err(e.clone()));
+                                got.push(Err(e.clone()));
                             }
-                        };
-                        got.push(d);
+                            (Ok(a), Ok(b)) => match method.describe_pair(a, b) {
+                                Ok((ds, dt)) => {
+                                    features_s += ds.seconds + dt.seconds;
+                                    frames_described += 2;
+                                    got.push(Ok(Arc::new(ds)));
+                                    got.push(Ok(Arc::new(dt)));
+                                }
+                                Err(e) => {
+                                    let msg = format!(
+                                        "descriptors of the pair {} → {} of {}: {e}",
+                                        pair.t0, pair.t1, pair.sequence
+                                    );
+                                    got.push(Err((PairStatus::FeaturesFailed, msg.clone())));
+                                    got.push(Err((PairStatus::FeaturesFailed, msg)));
+                                }
+                            },
+                        }
+                    } else {
+                        for key in &keys {
+                            if let Some(d) = described[m].get(key) {
+                                got.push(d.clone().map_err(|e| (PairStatus::FeaturesFailed, e)));
+                                continue;
+                            }
+                            let cloud = frames
+                                .entry(key.clone())
+                                .or_insert_with(|| {
+                                    load_frame(
+                                        source,
+                                        key,
+                                        cfg.source_keep_fraction,
+                                        cfg.sample_seed,
+                                    )
+                                })
+                                .clone();
+                            let d = match cloud {
+                                Err(e) => Err((
+                                    PairStatus::LoadFailed,
+                                    format!("frame {} of sequence {}: {e}", key.1, key.0),
+                                )),
+                                Ok(c) => {
+                                    let d = method.describe(&c).map(Arc::new).map_err(|e| {
+                                        format!("descriptors of frame {} of {}: {e}", key.1, key.0)
+                                    });
+                                    if let Ok(d) = &d {
+                                        features_s += d.seconds;
+                                        frames_described += 1;
+                                    }
+                                    described[m].insert(key.clone(), d.clone());
+                                    d.map_err(|e| (PairStatus::FeaturesFailed, e))
+                                }
+                            };
+                            got.push(d);
+                        }
                     }
                     let (s, t) = (got[0].clone(), got[1].clone());
                     match (s, t) {
@@ -1209,7 +1347,9 @@ pub fn evaluate_from(
                             // The source's heading candidates (HeadingSearch), learned only.
                             let mut sources = vec![s.clone()];
                             let searched = match (&cfg.heading_search, &method.kind) {
-                                (Some(h), MethodKind::Encoder(_)) => h.num_headings,
+                                (Some(h), MethodKind::Encoder(e)) if !e.describes_pairs() => {
+                                    h.num_headings
+                                }
                                 _ => 1,
                             };
                             for k in 1..searched {

@@ -643,6 +643,7 @@ fn heading_search_registers_the_candidate_that_matches() {
         features,
         dim,
         normals: None,
+        scored: None,
         num_input_points: points.len(),
         seconds: 0.0,
     };
@@ -803,4 +804,56 @@ fn source_thinning_reaches_the_source_only() {
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("source_keep_fraction"), "{err}");
     }
+}
+
+#[test]
+fn scored_sampling_draws_by_score_and_keeps_every_positive_when_they_are_few() {
+    let n = 200;
+    let points: Vec<[f32; 3]> = (0..n).map(|i| [i as f32, 0.0, 0.0]).collect();
+    let features: Vec<f32> = (0..n).map(|i| i as f32).collect();
+    // Scores: 0 for the first half, 1 for the second.
+    let scores: Vec<f32> = (0..n).map(|i| if i < n / 2 { 0.0 } else { 1.0 }).collect();
+    let d = Described {
+        points,
+        features,
+        dim: 1,
+        normals: None,
+        scored: Some(ScoredSampling {
+            scores: scores.clone(),
+            num_points: 50,
+        }),
+        num_input_points: n,
+        seconds: 0.0,
+    };
+    let sc = d.scored.clone().unwrap();
+    let (p, f) = sample_scored(&d, &sc, 3).unwrap();
+    assert_eq!(p.len(), 50);
+    assert!(
+        f.iter().all(|&i| i >= (n / 2) as f32),
+        "zero-score points are never drawn"
+    );
+    assert_eq!(f, sample_scored(&d, &sc, 3).unwrap().1, "seeded");
+    // More points asked than positive scores: every positive one, then zero-score ones.
+    let sc = ScoredSampling {
+        scores,
+        num_points: 150,
+    };
+    let (_, f) = sample_scored(&d, &sc, 3).unwrap();
+    assert_eq!(f.len(), 150);
+    let mut sorted = f.clone();
+    sorted.sort_by(f32::total_cmp);
+    sorted.dedup();
+    assert_eq!(sorted.len(), 150, "without replacement");
+    assert_eq!(f.iter().filter(|&&i| i >= (n / 2) as f32).count(), 100);
+    // A scan with no more points than asked keeps all; a score count that does not fit fails.
+    let all = ScoredSampling {
+        scores: vec![0.5; n],
+        num_points: n,
+    };
+    assert_eq!(sample_scored(&d, &all, 1).unwrap().0.len(), n);
+    let bad = ScoredSampling {
+        scores: vec![1.0; 3],
+        num_points: 2,
+    };
+    assert!(sample_scored(&d, &bad, 1).is_err());
 }
