@@ -39,6 +39,19 @@ pub enum DecoderFrame {
     Raw,
 }
 
+/// How Predator's augmentation rotates one cloud of a pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PredatorRotation {
+    /// Euler `zyx` angles, each uniform in `[0, 2π)` (the reference: any orientation).
+    Full,
+    /// A turn about the vertical by an angle uniform in `±yaw_range_deg / 2` (the CPU recipe's
+    /// choice for same-drive pairs, as the FCGF presets).
+    Yaw,
+    /// No rotation.
+    None,
+}
+
 /// Predator's training augmentation (`datasets/kitti.py`, train only, network input only).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -47,9 +60,10 @@ pub struct PredatorAugmentation {
     pub enabled: bool,
     /// Full width of the per-coordinate uniform noise, `(u − ½)·noise` \[m\] (`augment_noise`).
     pub noise: f32,
-    /// Rotate one of the two clouds (either with probability ½) by Euler `zyx` angles, each
-    /// uniform in `[0, 2π)`.
-    pub rotate: bool,
+    /// The rotation of one of the two clouds (either with probability ½).
+    pub rotation: PredatorRotation,
+    /// Full width of the yaw draw of [`PredatorRotation::Yaw`] \[deg\].
+    pub yaw_range_deg: f64,
     /// Each cloud is shifted by a vector uniform in `[−shift_range, shift_range]³` \[m\]
     /// (`augment_shift_range`).
     pub shift_range: f32,
@@ -65,7 +79,8 @@ impl Default for PredatorAugmentation {
         PredatorAugmentation {
             enabled: true,
             noise: 0.01,
-            rotate: true,
+            rotation: PredatorRotation::Full,
+            yaw_range_deg: 360.0,
             shift_range: 2.0,
             min_scale: 0.8,
             max_scale: 1.2,
@@ -142,6 +157,13 @@ impl PredatorAugmentation {
                 "must be a length ≥ 0 [m]",
             ));
         }
+        if !(self.yaw_range_deg.is_finite() && (0.0..=360.0).contains(&self.yaw_range_deg)) {
+            return Err(Error::config(
+                key("yaw_range_deg"),
+                self.yaw_range_deg,
+                "must be in [0, 360] [deg]",
+            ));
+        }
         if !(self.shift_range.is_finite() && self.shift_range >= 0.0) {
             return Err(Error::config(
                 key("shift_range"),
@@ -177,14 +199,24 @@ impl PredatorAugmentation {
                 *v += (rng.random::<f32>() - 0.5) * self.noise;
             }
         }
-        if self.rotate {
-            let a: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() * std::f64::consts::TAU);
-            // scipy's `from_euler('zyx', [z, y, x])`, lower case = extrinsic: about the fixed
-            // z axis first, then y, then x, so R = Rx · Ry · Rz.
-            let r = Rotation3::from_axis_angle(&Vector3::x_axis(), a[2])
-                * Rotation3::from_axis_angle(&Vector3::y_axis(), a[1])
-                * Rotation3::from_axis_angle(&Vector3::z_axis(), a[0]);
-            let q = UnitQuaternion::from_rotation_matrix(&r);
+        let rotation = match self.rotation {
+            PredatorRotation::Full => {
+                let a: [f64; 3] =
+                    std::array::from_fn(|_| rng.random::<f64>() * std::f64::consts::TAU);
+                // scipy's `from_euler('zyx', [z, y, x])`, lower case = extrinsic: about the
+                // fixed z axis first, then y, then x, so R = Rx · Ry · Rz.
+                let r = Rotation3::from_axis_angle(&Vector3::x_axis(), a[2])
+                    * Rotation3::from_axis_angle(&Vector3::y_axis(), a[1])
+                    * Rotation3::from_axis_angle(&Vector3::z_axis(), a[0]);
+                Some(UnitQuaternion::from_rotation_matrix(&r))
+            }
+            PredatorRotation::Yaw => {
+                let a = (rng.random::<f64>() - 0.5) * self.yaw_range_deg.to_radians();
+                Some(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), a))
+            }
+            PredatorRotation::None => None,
+        };
+        if let Some(q) = rotation {
             if rng.random::<f64>() > 0.5 {
                 aug.source_rotation = q;
             } else {
@@ -434,7 +466,7 @@ mod tests {
         );
         // Noise moves each coordinate by at most half its width.
         let cfg = PredatorAugmentation {
-            rotate: false,
+            rotation: PredatorRotation::None,
             shift_range: 0.0,
             min_scale: 1.0,
             max_scale: 1.0,
@@ -448,6 +480,22 @@ mod tests {
             .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
             .fold(0f32, f32::max);
         assert!(max > 1e-4 && max <= 0.005 + 1e-6, "{max}");
+        // A yaw turn stays about the vertical and within half its range.
+        let cfg = PredatorAugmentation {
+            rotation: PredatorRotation::Yaw,
+            yaw_range_deg: 30.0,
+            ..PredatorAugmentation::default()
+        };
+        for _ in 0..20 {
+            let (mut s, mut t) = (src.clone(), tgt.clone());
+            let aug = cfg.draw(&mut s, &mut t, &mut rng);
+            for q in [aug.source_rotation, aug.target_rotation] {
+                assert!(q.angle() <= 15f64.to_radians() + 1e-9);
+                if let Some(axis) = q.axis() {
+                    assert!(axis.z.abs() > 1.0 - 1e-9);
+                }
+            }
+        }
     }
 
     #[test]

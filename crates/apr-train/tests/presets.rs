@@ -23,9 +23,17 @@ fn every_preset_parses_and_validates() {
             "{}: `name` should be the file name",
             path.display()
         );
-        // The method is in the name: `fcgf-…` trains no decoder, `fcgf-apr-{a,s}-…` do.
-        let apr = stem.starts_with("fcgf-apr-");
-        assert_eq!(c.model.method == Method::Apr, apr, "{stem}");
+        // The method is in the name: `fcgf-…` and `predator-…` train no decoder,
+        // `fcgf-apr-{a,s}-…` and `predator-apr-a-…` do.
+        let apr = stem.starts_with("fcgf-apr-") || stem.starts_with("predator-apr-");
+        let predator = stem.starts_with("predator-");
+        let want = match (predator, apr) {
+            (false, false) => Method::Fcgf,
+            (false, true) => Method::Apr,
+            (true, false) => Method::Predator,
+            (true, true) => Method::PredatorApr,
+        };
+        assert_eq!(c.model.method, want, "{stem}");
         if apr {
             let symmetric = stem.starts_with("fcgf-apr-s-");
             assert_eq!(
@@ -44,6 +52,10 @@ fn every_preset_parses_and_validates() {
         "fcgf-synth",
         "fcgf-apr-a-synth",
         "fcgf-apr-s-synth",
+        "predator-kitti",
+        "predator-apr-a-kitti",
+        "predator-synth",
+        "predator-apr-a-synth",
     ] {
         assert!(
             names.iter().any(|n| n == want),

@@ -386,6 +386,41 @@ pub fn balanced_bce(logits: &Tensor, labels: &[f32]) -> Result<Option<BalancedBc
     }))
 }
 
+/// Rows of `a` per block of [`best_inner_products`].
+const ARGMAX_BLOCK_ROWS: usize = 256;
+
+/// For each row of `a`, the row of `b` of largest inner product, and for each row of `b`, the
+/// row of `a` (the first on ties), computed block by block so the `|a| × |b|` matrix is never
+/// held whole (overlap points of two dense scans make it gigabytes).
+fn best_inner_products(a: &Tensor, b: &Tensor) -> Result<(Vec<u32>, Vec<u32>)> {
+    let a = a.to_dtype(DType::F32)?;
+    let bt = b.to_dtype(DType::F32)?.t()?.contiguous()?;
+    let (na, nb) = (a.dim(0)?, bt.dim(1)?);
+    let mut rows = Vec::with_capacity(na);
+    let mut col_value = vec![f32::NEG_INFINITY; nb];
+    let mut col_arg = vec![0u32; nb];
+    let mut start = 0;
+    while start < na {
+        let n = ARGMAX_BLOCK_ROWS.min(na - start);
+        let block: Vec<f32> = a.narrow(0, start, n)?.matmul(&bt)?.flatten_all()?.to_vec1()?;
+        for (i, row) in block.chunks_exact(nb).enumerate() {
+            let mut best = 0;
+            for (k, &v) in row.iter().enumerate() {
+                if v > row[best] {
+                    best = k;
+                }
+                if v > col_value[k] {
+                    col_value[k] = v;
+                    col_arg[k] = (start + i) as u32;
+                }
+            }
+            rows.push(best as u32);
+        }
+        start += n;
+    }
+    Ok((rows, col_arg))
+}
+
 /// The overlap points of each side: sorted unique indices appearing in the correspondences.
 fn overlap_points(correspondences: &[[u32; 2]]) -> (Vec<u32>, Vec<u32>) {
     let mut s: Vec<u32> = correspondences.iter().map(|c| c[0]).collect();
@@ -455,29 +490,23 @@ pub fn matchability_loss(
         return Ok(None);
     }
     let dev = src_feats.device();
-    let fs = src_feats.index_select(&Tensor::from_slice(&s, s.len(), dev)?, 0)?;
-    let ft = tgt_feats.index_select(&Tensor::from_slice(&t, t.len(), dev)?, 0)?;
-    let scores: Vec<Vec<f64>> = fs.matmul(&ft.t()?)?.to_dtype(DType::F64)?.to_vec2()?;
-    let argmax = |v: &[f64]| {
-        let mut best = 0;
-        for k in 1..v.len() {
-            if v[k] > v[best] {
-                best = k;
-            }
-        }
-        best
-    };
+    let fs = src_feats
+        .detach()
+        .index_select(&Tensor::from_slice(&s, s.len(), dev)?, 0)?;
+    let ft = tgt_feats
+        .detach()
+        .index_select(&Tensor::from_slice(&t, t.len(), dev)?, 0)?;
+    let (row_best, col_best) = best_inner_products(&fs, &ft)?;
     let r = config.matchability_radius;
     let mut labels = Vec::with_capacity(s.len() + t.len());
     for (a, &i) in s.iter().enumerate() {
-        let b = argmax(&scores[a]);
+        let b = row_best[a] as usize;
         labels.push(f32::from(u8::from(
             dist(src_aligned[i as usize], tgt[t[b] as usize]) < r,
         )));
     }
     for (b, &j) in t.iter().enumerate() {
-        let col: Vec<f64> = scores.iter().map(|row| row[b]).collect();
-        let a = argmax(&col);
+        let a = col_best[b] as usize;
         labels.push(f32::from(u8::from(
             dist(tgt[j as usize], src_aligned[s[a] as usize]) < r,
         )));

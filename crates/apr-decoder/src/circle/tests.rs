@@ -244,3 +244,33 @@ fn matchability_labels_follow_the_descriptor_nearest_neighbour() {
             .is_none()
     );
 }
+
+#[test]
+fn blocked_best_inner_products_equal_the_whole_matrix() {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (na, nb, c) = (600, 457, 8);
+    let mut v = |n: usize| -> Tensor {
+        let x: Vec<f32> = (0..n * c).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        Tensor::from_vec(x, (n, c), &candle_core::Device::Cpu).unwrap()
+    };
+    let (a, b) = (v(na), v(nb));
+    let (rows, cols) = best_inner_products(&a, &b).unwrap();
+    let m: Vec<Vec<f32>> = a.matmul(&b.t().unwrap()).unwrap().to_vec2().unwrap();
+    let first_max = |x: &[f32]| {
+        let mut best = 0;
+        for k in 1..x.len() {
+            if x[k] > x[best] {
+                best = k;
+            }
+        }
+        best as u32
+    };
+    for (i, row) in m.iter().enumerate() {
+        assert_eq!(rows[i], first_max(row), "row {i}");
+    }
+    for j in 0..nb {
+        let col: Vec<f32> = m.iter().map(|r| r[j]).collect();
+        assert_eq!(cols[j], first_max(&col), "column {j}");
+    }
+}
