@@ -782,3 +782,64 @@ fn register_and_eval_take_one_path() {
     }
     assert_eq!(v["graph"]["inliers"], record["num_inliers"]);
 }
+
+/// Predator+APR(a) through the commands a user types: `apr train` on a tiny three-layer
+/// KPFCNN (one pair per step; the neighbour limits calibrated before the first step), `apr
+/// eval --run` (its rows described pair by pair, points drawn by score), `apr register
+/// --weights` on two scans.
+#[test]
+fn predator_trains_evaluates_and_registers_through_the_cli() {
+    let data = dataset().join("data");
+    let dir = tempfile::tempdir().unwrap();
+    let runs = dir.path().join("runs");
+    let text_cfg = std::fs::read_to_string(config(dir.path(), "p", &data)).unwrap();
+    let text_cfg = text_cfg
+        .replace("method = \"fcgf\"", "method = \"predator_apr\"")
+        .replace("batch_size = 2", "batch_size = 1")
+        .replace("max_pairs_per_epoch = 8", "max_pairs_per_epoch = 2")
+        .replace("num_epochs = 2", "num_epochs = 1")
+        + "[model.predator]\nfirst_channels = 16\nfinal_channels = 16\nnum_layers = 3\n\
+           gnn_channels = 16\n[decoder.asymmetric]\nhidden_channels = [16]\n\
+           [predator.calibration]\nmin_samples = 200\nmax_pairs = 4\n";
+    let cfg = dir.path().join("p.toml");
+    std::fs::write(&cfg, text_cfg).unwrap();
+    let out = train(&cfg, &runs).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let encoder = runs.join("p/checkpoints/encoder.safetensors");
+    let ck = apr_model::Checkpoint::read(&encoder).unwrap();
+    assert_eq!(ck.neighbor_limits().map(<[usize]>::len), Some(3));
+
+    let list = dir.path().join("pairs.csv");
+    std::fs::write(&list, "sequence,t0,t1\n01,10,14\n01,30,33\n").unwrap();
+    let eval_out = dir.path().join("eval");
+    let out = eval(&list, &data, &eval_out)
+        .arg("--run")
+        .arg(runs.join("p"))
+        .args(["--no-fpfh", "--ransac-iterations", "20000"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let records = std::fs::read_to_string(eval_out.join("results.csv")).unwrap();
+    assert_eq!(records.lines().count(), 3, "{records}");
+    assert!(
+        records.lines().skip(1).all(|l| l.starts_with("p,")),
+        "{records}"
+    );
+    // Described as pairs: both frames of each pair, nothing failed before registration.
+    assert!(!records.contains("features_failed"), "{records}");
+    assert!(!records.contains("load_failed"), "{records}");
+
+    let scans = data.join("sequences/01/velodyne");
+    let out = apr()
+        .arg("register")
+        .arg(scans.join("000010.bin"))
+        .arg(scans.join("000014.bin"))
+        .arg("--weights")
+        .arg(&encoder)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(&text(&out.stdout)).unwrap();
+    assert!(v["target_from_source"].is_array(), "{v}");
+}

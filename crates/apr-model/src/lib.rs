@@ -25,6 +25,10 @@
 //!   reference code misbehaves") and their seeded draws, which training applies.
 //! * [`rng`]: the seeded ChaCha8 streams every random choice of training and evaluation draws
 //!   from.
+//! * [`predator`]: what Predator and Predator+APR(a) add to an experiment (`[predator]`: the
+//!   loss weights and the matchability switch, Predator's augmentation, the neighbour
+//!   calibration, the scored sampling at registration) and the centroid grid of their layer-0
+//!   points. A Predator [`Encoder`] describes pairs ([`Encoder::pair_features`]).
 //!
 //! # Evaluation
 //! ```text

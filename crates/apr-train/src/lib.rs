@@ -1,4 +1,5 @@
-//! Training of FCGF and FCGF+APR: the loop, the optimiser, checkpoint writing and validation
+//! Training of FCGF, FCGF+APR, Predator and Predator+APR(a): the loop, the optimiser, checkpoint
+//! writing and validation
 //! (Liu et al., *APR: Online Distant Point Cloud Registration through Aggregated Point Cloud
 //! Reconstruction*, IJCAI 2023, §4.3 "Loss Formulation" and §5 "Training Strategy"; the upstream
 //! file behind each step is in docs/REFERENCES.md, 'Protocol by protocol').
@@ -21,7 +22,15 @@
 //! * [`checkpoint`]: training checkpoints (model, optimiser state, [`TrainingState`]) written
 //!   atomically in `apr-model`'s format.
 //! * [`data`]: training pairs and samples (the augmentation of `apr_model::augment`, the
-//!   preprocessing of `apr_model::preprocess`, which inference shares).
+//!   preprocessing of `apr_model::preprocess`, which inference shares; Predator's samples:
+//!   raw layer-0 centroids with their correspondences for the losses, the augmented input
+//!   pyramid for the network).
+//! * Predator (`model.method = "predator"` or `"predator_apr"`, Predator `lib/trainer.py`,
+//!   Predator_APR): the same loop with one pair per step by default; `L = w_c·L_circle +
+//!   w_o·L_overlap + w_s·L_matchability (+ λ1·ΣCD + λ2·ΣL2)` ([`model`]); the neighbour limits
+//!   calibrated on the first stage's training pairs before the first step and saved in every
+//!   checkpoint; the matchability weight switched on after a validation whose circle-loss
+//!   recall exceeds `predator.saliency_recall_threshold` (0.3), and off when it falls back.
 //!
 //! Descriptors of a trained model (`apr_model::Encoder`) and the evaluation protocol
 //! (`apr_model::eval`) live in `apr-model`.
@@ -40,6 +49,9 @@
 //! * `data.augmentation.scale_apc = false` (quirk 3: APC not scaled with its key frame);
 //! * `data.augmentation.scale_translation = false` (FCGF: ground-truth translation unscaled);
 //! * `evaluation.augment = true` (quirk 1: validation pairs rotated as training pairs);
+//! * `decoder.asymmetric.offsets = "relu_batch_norm"` (quirk 5: Predator_APR's MLP ends in
+//!   ReLU + BatchNorm) and `predator.decoder_frame = "raw"` (Predator_APR reconstructs the raw
+//!   APC from features of the augmented input);
 //! * `data.aggregate.crop_center = "key_centroid"` (quirk 1's effect on the APC crop).
 //!
 //! Pairs with fewer than `data.min_positive_pairs` positives (FCGF raises at 1000) and

@@ -375,7 +375,11 @@ fn run_learned(
     truth: Option<Pose>,
 ) -> anyhow::Result<()> {
     let encoder = super::eval::load_encoder(weights)?;
-    let voxel = encoder.config().data.voxel_size;
+    let c = encoder.config();
+    let voxel = match c.backbone() {
+        apr_model::Backbone::Fcgf => c.data.voxel_size,
+        apr_model::Backbone::Predator => c.model.predator.first_subsampling,
+    };
     let method = apr_model::eval::EvalMethod::encoder("learned", encoder);
     let mut cfg = apr_model::eval::EvalConfig::default();
     cfg.ransac.max_iterations = args.ransac_iterations;

@@ -402,7 +402,11 @@ fn best_inner_products(a: &Tensor, b: &Tensor) -> Result<(Vec<u32>, Vec<u32>)> {
     let mut start = 0;
     while start < na {
         let n = ARGMAX_BLOCK_ROWS.min(na - start);
-        let block: Vec<f32> = a.narrow(0, start, n)?.matmul(&bt)?.flatten_all()?.to_vec1()?;
+        let block: Vec<f32> = a
+            .narrow(0, start, n)?
+            .matmul(&bt)?
+            .flatten_all()?
+            .to_vec1()?;
         for (i, row) in block.chunks_exact(nb).enumerate() {
             let mut best = 0;
             for (k, &v) in row.iter().enumerate() {
