@@ -62,6 +62,16 @@ impl Linear {
         Ok(Linear { weight, bias })
     }
 
+    /// The weight `[out, in]`.
+    pub(crate) fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// Whether the map has a bias.
+    pub(crate) fn has_bias(&self) -> bool {
+        self.bias.is_some()
+    }
+
     /// # Shapes
     /// `[N, in]` → `[N, out]`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -245,26 +255,45 @@ struct MaxPoolOp {
     neighbors: Arc<Neighbors>,
 }
 
-/// For query `i` and channel `c`: the index of the first maximal neighbour, or `None` where
-/// the shadow's zero wins.
-fn argmax_rows(n: &Neighbors, x: &[f32], c: usize) -> Vec<Option<u32>> {
-    let m = n.num_queries();
+/// The "none" of [`argmax_rows`]: the shadow's zero is the maximum.
+const SHADOW_WINS: u32 = u32::MAX;
+
+/// For query `i` and channel `c` (entry `i·c + ch`): the index of the first maximal neighbour,
+/// or [`SHADOW_WINS`] where the shadow's zero is larger than every neighbour (a row padded with
+/// the shadow starts from it, so a neighbour must exceed 0 to win). Rows in parallel; within a
+/// row the neighbours in list order, each with its channels contiguous.
+fn argmax_rows(n: &Neighbors, x: &[f32], c: usize) -> Vec<u32> {
+    use rayon::prelude::*;
     let shadow = n.num_supports() as u32;
-    let mut out = vec![None; m * c];
-    for i in 0..m {
-        let row = n.row(i);
-        let has_shadow = row.contains(&shadow);
-        for ch in 0..c {
-            let mut best: Option<(f32, u32)> = has_shadow.then_some((0.0, shadow));
+    let mut out = vec![SHADOW_WINS; n.num_queries() * c];
+    if c == 0 {
+        return out;
+    }
+    out.par_chunks_mut(c).enumerate().for_each_init(
+        || vec![0f32; c],
+        |best, (i, arg)| {
+            let row = n.row(i);
+            let mut started = row.contains(&shadow);
+            if started {
+                best.fill(0.0);
+            }
             for &j in row.iter().filter(|&&j| j != shadow) {
-                let v = x[j as usize * c + ch];
-                if best.is_none_or(|(b, _)| v > b) {
-                    best = Some((v, j));
+                let v = &x[j as usize * c..(j as usize + 1) * c];
+                if !started {
+                    best.copy_from_slice(v);
+                    arg.fill(j);
+                    started = true;
+                    continue;
+                }
+                for ch in 0..c {
+                    if v[ch] > best[ch] {
+                        best[ch] = v[ch];
+                        arg[ch] = j;
+                    }
                 }
             }
-            out[i * c + ch] = best.and_then(|(_, j)| (j != shadow).then_some(j));
-        }
-    }
+        },
+    );
     out
 }
 
@@ -292,7 +321,13 @@ impl CustomOp1 for MaxPoolOp {
         let y: Vec<f32> = arg
             .iter()
             .enumerate()
-            .map(|(k, j)| j.map_or(0.0, |j| x[j as usize * c + k % c]))
+            .map(|(k, &j)| {
+                if j == SHADOW_WINS {
+                    0.0
+                } else {
+                    x[j as usize * c + k % c]
+                }
+            })
             .collect();
         Ok((
             CpuStorage::F32(y),
@@ -306,9 +341,9 @@ impl CustomOp1 for MaxPoolOp {
         let gs: Vec<f32> = g.flatten_all()?.to_vec1()?;
         let arg = argmax_rows(&self.neighbors, &xs, c);
         let mut dx = vec![0f32; n * c];
-        for (k, j) in arg.iter().enumerate() {
-            if let Some(j) = j {
-                dx[*j as usize * c + k % c] += gs[k];
+        for (k, &j) in arg.iter().enumerate() {
+            if j != SHADOW_WINS {
+                dx[j as usize * c + k % c] += gs[k];
             }
         }
         Ok(Some(Tensor::from_vec(dx, (n, c), x.device())?))
@@ -336,4 +371,69 @@ pub(crate) fn nearest_upsample(x: &Tensor, upsamples: &Neighbors) -> Result<Tens
         .collect();
     let idx = Tensor::from_vec(first, upsamples.num_queries(), x.device())?;
     Ok(padded.index_select(&idx, 0)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    /// The reference's max pool written plainly: the shadow row is a zero row of the padded
+    /// features, `max` over the gathered neighbours, the gradient to the first maximum.
+    fn naive(n: &Neighbors, x: &[f32], c: usize) -> (Vec<f32>, Vec<f32>) {
+        let shadow = n.num_supports() as u32;
+        let mut y = vec![0f32; n.num_queries() * c];
+        let mut dx = vec![0f32; n.num_supports() * c];
+        for i in 0..n.num_queries() {
+            for ch in 0..c {
+                let mut best: Option<(f32, u32)> = None;
+                for &j in n.row(i) {
+                    let v = if j == shadow { 0.0 } else { x[j as usize * c + ch] };
+                    // The shadow's zero, wherever it sits, counts before every neighbour.
+                    let earlier = j == shadow && best.is_some_and(|(b, _)| v == b);
+                    if best.is_none_or(|(b, _)| v > b) || earlier {
+                        best = Some((v, j));
+                    }
+                }
+                let (v, j) = best.unwrap();
+                y[i * c + ch] = v;
+                if j != shadow {
+                    dx[j as usize * c + ch] += 1.0;
+                }
+            }
+        }
+        (y, dx)
+    }
+
+    #[test]
+    fn the_max_pool_and_its_gradient_match_the_plain_definition() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let (supports, queries, c) = (50, 37, 5);
+        let x: Vec<f32> = (0..supports * c)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        // Rows of 1–6 neighbours, some padded with the shadow; all-negative rows lose to it.
+        let rows: Vec<Vec<u32>> = (0..queries)
+            .map(|_| {
+                let k = rng.random_range(1..=6);
+                (0..k).map(|_| rng.random_range(0..supports as u32)).collect()
+            })
+            .collect();
+        let n = Arc::new(Neighbors::from_rows(supports, &rows, None).unwrap());
+        let xt = candle_core::Var::from_vec(x.clone(), (supports, c), &candle_core::Device::Cpu)
+            .unwrap();
+        let y = max_pool(xt.as_tensor(), &n).unwrap();
+        let (want_y, want_dx) = naive(&n, &x, c);
+        assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), want_y);
+        let grads = y.sum_all().unwrap().backward().unwrap();
+        let dx: Vec<f32> = grads
+            .get(xt.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(dx, want_dx);
+        assert!(want_y.iter().any(|&v| v == 0.0), "some row loses to the shadow");
+    }
 }

@@ -7,7 +7,9 @@ use candle_core::{D, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::blocks::{Linear, instance_norm, leaky_relu};
+use apr_sparse::kpconv::Neighbors;
+
+use super::blocks::{Linear, instance_norm, leaky_relu, max_pool};
 use crate::{Error, Result};
 
 /// One layer of the module.
@@ -42,12 +44,21 @@ fn knn_graph(coords: &[[f32; 3]], k: usize) -> Result<(Vec<u32>, usize)> {
     Ok((idx, k))
 }
 
-/// `cat(x_i, x_j − x_i)` over the graph: `[N·k, 2C]`.
-fn edge_features(x: &Tensor, idx: &Tensor, k: usize) -> Result<Tensor> {
+/// The bias-free 1×1 convolution `conv` of the edge features `cat(x_i, x_j − x_i)` of the
+/// graph, `[N·k, out]`, without building them: with `W = [W_a | W_b]`,
+/// `W·[x_i; x_j − x_i] = (W_a − W_b)·x_i + W_b·x_j`, two `[N, C] × [C, out]` products and a
+/// gather instead of one `[N·k, 2C] × [2C, out]` product over copied features.
+fn edge_conv(x: &Tensor, idx: &Tensor, k: usize, conv: &Linear) -> Result<Tensor> {
     let (n, c) = x.dims2()?;
-    let nb = x.index_select(idx, 0)?.reshape((n, k, c))?;
-    let center = x.unsqueeze(1)?.broadcast_as((n, k, c))?;
-    Ok(Tensor::cat(&[&center, &nb.sub(&center)?], 2)?.reshape((n * k, 2 * c))?)
+    debug_assert!(!conv.has_bias());
+    let w = conv.weight();
+    let wa = w.narrow(1, 0, c)?;
+    let wb = w.narrow(1, c, c)?;
+    let a = x.matmul(&wa.sub(&wb)?.t()?.contiguous()?)?;
+    let b = x.matmul(&wb.t()?.contiguous()?)?;
+    let out = a.dim(1)?;
+    let bj = b.index_select(idx, 0)?.reshape((n, k, out))?;
+    Ok(bj.broadcast_add(&a.unsqueeze(1)?)?.reshape((n * k, out))?)
 }
 
 /// DGCNN's EdgeConv stack (`SelfAttention`): two edge convolutions on the coordinate kNN
@@ -72,19 +83,27 @@ impl SelfAttention {
 
     /// # Shapes
     /// `[N, C]` → `[N, C]` (replaces the features; no residual).
-    fn forward(&self, coords: &[[f32; 3]], x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward(&self, coords: &[[f32; 3]], x: &Tensor) -> Result<Tensor> {
         let (n, c) = x.dims2()?;
         let (idx, k) = knn_graph(coords, self.k)?;
+        // The max over each point's k edges, as the fused max pool over rows `i·k .. i·k + k`
+        // (no shadow): the same values as a `max` over the middle axis of `[N, k, C]`, with a
+        // cheaper backward.
+        let kk = k.max(1);
+        let groups = std::sync::Arc::new(Neighbors::new(
+            n * kk,
+            kk,
+            (0..(n * kk) as u32).collect(),
+        )?);
         let edge = |f: &Tensor, conv: &Linear| -> Result<Tensor> {
             let e = if k == 0 {
-                Tensor::cat(&[f, &f.zeros_like()?], 1)?
+                conv.forward(&Tensor::cat(&[f, &f.zeros_like()?], 1)?)?
             } else {
                 let idx = Tensor::from_slice(&idx, idx.len(), f.device())?;
-                edge_features(f, &idx, k)?
+                edge_conv(f, &idx, k, conv)?
             };
-            let y = leaky_relu(&instance_norm(&conv.forward(&e)?)?, SLOPE)?;
-            let out = y.dim(1)?;
-            Ok(y.reshape((n, k.max(1), out))?.max(1)?)
+            let y = leaky_relu(&instance_norm(&e)?, SLOPE)?;
+            max_pool(&y, &groups)
         };
         let x1 = edge(x, &self.conv1)?;
         let x2 = edge(&x1, &self.conv2)?;
@@ -222,4 +241,42 @@ impl Gnn {
 /// `softmax_rows(a) · s` for the cross-overlap scores.
 pub(crate) fn softmax_rows_times(a: &Tensor, s: &Tensor) -> Result<Tensor> {
     Ok(candle_nn::ops::softmax(a, D::Minus1)?.matmul(s)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use rand::{RngExt, SeedableRng};
+
+    #[test]
+    fn the_edge_convolution_equals_the_convolution_of_the_built_edge_features() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let (n, c, out, k) = (30, 6, 5, 4);
+        let x: Vec<f64> = (0..n * c).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let x = Tensor::from_vec(x, (n, c), &Device::Cpu).unwrap();
+        let vm = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+        let conv = Linear::new(vb.pp("conv"), 2 * c, out, false).unwrap();
+        let idx: Vec<u32> = (0..n * k).map(|_| rng.random_range(0..n as u32)).collect();
+        let idx = Tensor::from_vec(idx, n * k, &Device::Cpu).unwrap();
+        let got = edge_conv(&x, &idx, k, &conv).unwrap();
+        // The features built as the reference does: cat(x_i, x_j − x_i), then the 1×1 conv.
+        let nb = x.index_select(&idx, 0).unwrap().reshape((n, k, c)).unwrap();
+        let center = x.unsqueeze(1).unwrap().broadcast_as((n, k, c)).unwrap();
+        let e = Tensor::cat(&[&center, &nb.sub(&center).unwrap()], 2)
+            .unwrap()
+            .reshape((n * k, 2 * c))
+            .unwrap();
+        let want = conv.forward(&e).unwrap();
+        let d = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        assert!(d < 1e-12, "{d}");
+    }
 }

@@ -7,6 +7,12 @@
 //! time of a forward pass (evaluation mode, kernel maps built from scratch as for every new scan)
 //! and of a forward + backward pass (training mode, loss `Σ F ⊙ G`).
 //!
+//! `apr bench predator SOURCE TARGET [--preset lite|reference] [--repeats 5] [--threads N]`
+//! times Predator on a pair (its descriptors need both scans): the layer-0 centroids at 0.3 m
+//! and the input pyramid (neighbour limits calibrated on this pair, as training calibrates them
+//! on its pairs), the forward pass, and forward + backward (loss `Σ F ⊙ G` on the descriptors
+//! and both score heads), with the peak memory the process reached.
+//!
 //! `apr bench train-step SOURCE TARGET [--config FILE] [--gt FILE] [--source-apc FILE
 //! --target-apc FILE] [--repeats 5]` times one training step on a pair of scans, split as in
 //! `docs/PERFORMANCE.md`: data (augmentation, voxelization, positive pairs), forward (encoder on
@@ -38,6 +44,26 @@ enum Target {
     Fcgf(FcgfArgs),
     /// Median time of one training step on a pair of scans, split into its parts.
     TrainStep(TrainStepArgs),
+    /// Median pyramid, forward and forward + backward time of Predator on a pair of scans.
+    Predator(PredatorArgs),
+}
+
+/// Arguments of `apr bench predator`.
+#[derive(Debug, clap::Args)]
+struct PredatorArgs {
+    /// Source scan (any point-cloud format).
+    source: PathBuf,
+    /// Target scan.
+    target: PathBuf,
+    /// Network: `lite` (first 64 channels, GNN 128) or `reference` (Predator's KITTI network).
+    #[arg(long, default_value = "lite")]
+    preset: String,
+    /// Timed repetitions of each measurement (after one warm-up run).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Worker threads (default: rayon's default).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// Arguments of `apr bench train-step`.
@@ -99,6 +125,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .context("building the thread pool")?
                 .install(|| fcgf(a)),
             None => fcgf(a),
+        },
+        Target::Predator(a) => match a.threads {
+            Some(n) => rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .context("building the thread pool")?
+                .install(|| predator(a)),
+            None => predator(a),
         },
         Target::TrainStep(a) => match a.threads {
             Some(n) => rayon::ThreadPoolBuilder::new()
@@ -409,5 +443,95 @@ fn fcgf(a: FcgfArgs) -> anyhow::Result<()> {
     );
     println!("forward           median {:8.1} ms", ms(median(tf)));
     println!("forward+backward  median {:8.1} ms", ms(median(tfb)));
+    Ok(())
+}
+
+/// Peak resident memory of this process \[MiB\] (`VmHWM` of `/proc/self/status`), where the
+/// system reports it.
+fn peak_memory_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn predator(a: PredatorArgs) -> anyhow::Result<()> {
+    use apr_backbone::predator::{Predator, PredatorConfig, PredatorPreset};
+    use apr_sparse::kpconv::NeighborCalibration;
+    anyhow::ensure!(a.repeats > 0, "--repeats must be at least 1");
+    let preset = match a.preset.as_str() {
+        "lite" => PredatorPreset::Lite,
+        "reference" => PredatorPreset::Reference,
+        other => anyhow::bail!("--preset {other}: expected `lite` or `reference`"),
+    };
+    let config = PredatorConfig::preset(preset);
+    let read =
+        |p: &PathBuf| apr_cloud::io::read(p).with_context(|| format!("reading {}", p.display()));
+    let (source, target) = (read(&a.source)?, read(&a.target)?);
+    let grid = config.first_subsampling;
+    let s = apr_model::predator::layer0_points(&source, grid, None)?;
+    let t = apr_model::predator::layer0_points(&target, grid, None)?;
+    let size = NeighborCalibration::histogram_size(5.0);
+    let full = apr_model::features::predator_pyramid(
+        &s,
+        &t,
+        &config,
+        Some(&vec![size; config.num_layers]),
+    )?;
+    let mut cal = NeighborCalibration::new(config.num_layers, size);
+    cal.add(&full)?;
+    let limits: Vec<usize> = cal.limits(0.8).into_iter().map(|l| l.max(1)).collect();
+    let varmap = VarMap::new();
+    let dev = Device::Cpu;
+    let net = Predator::new(&config, seeded_var_builder(&varmap, 0, DType::F32, &dev))?;
+    let pyramid = || apr_model::features::predator_pyramid(&s, &t, &config, Some(&limits));
+    let time = |f: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<Vec<Duration>> {
+        f()?; // warm-up
+        (0..a.repeats)
+            .map(|_| {
+                let t = Instant::now();
+                f()?;
+                Ok(t.elapsed())
+            })
+            .collect()
+    };
+    let tp = time(&|| {
+        pyramid()?;
+        Ok(())
+    })?;
+    let p = pyramid()?;
+    let forward = || -> anyhow::Result<()> {
+        apr_model::features::run_predator(&net, &p)?;
+        Ok(())
+    };
+    let forward_backward = || -> anyhow::Result<()> {
+        let out = apr_model::features::run_predator(&net, &p)?;
+        let g = Tensor::ones(out.features.dims(), DType::F32, &dev)?;
+        let loss = ((out.features * &g)?.sum_all()?
+            + out.overlap_logits.sum_all()?
+            + out.saliency_logits.sum_all()?)?;
+        loss.backward()?;
+        Ok(())
+    };
+    let tf = time(&forward)?;
+    let tfb = time(&forward_backward)?;
+    let params: usize = apr_sparse::checkpoint::num_trainable_parameters(&varmap);
+    println!(
+        "{} + {}: {} + {} layer-0 points at {grid} m, layers {:?} points, neighbour limits {limits:?} (calibrated on this pair); {:?} ({params} parameters); {} threads; {} repeats",
+        a.source.display(),
+        a.target.display(),
+        s.len(),
+        t.len(),
+        p.layers.iter().map(|l| l.points.len()).collect::<Vec<_>>(),
+        preset,
+        rayon::current_num_threads(),
+        a.repeats
+    );
+    println!("pyramid           median {:8.1} ms", ms(median(tp)));
+    println!("forward           median {:8.1} ms (the pair)", ms(median(tf)));
+    println!("forward+backward  median {:8.1} ms (the pair)", ms(median(tfb)));
+    if let Some(m) = peak_memory_mib() {
+        println!("peak memory       {m:8.0} MiB");
+    }
     Ok(())
 }

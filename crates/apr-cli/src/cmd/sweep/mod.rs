@@ -281,7 +281,14 @@ impl Drop for Lock {
 /// Runs `apr ARGS` as a child in its own process group (a terminal's Ctrl-C reaches it once,
 /// through [`crate::stop`]); stdout is kept when `capture`.
 fn child(lock: &Lock, args: &[String], capture: bool) -> anyhow::Result<(i32, String)> {
-    let exe = std::env::current_exe().context("finding the apr binary")?;
+    // `/proc/self/exe` runs this very binary even after a rebuild has replaced its file (the
+    // path `current_exe` gives then no longer exists), so a sweep runs one build throughout.
+    let proc_exe = std::path::Path::new("/proc/self/exe");
+    let exe = if proc_exe.exists() {
+        proc_exe.to_path_buf()
+    } else {
+        std::env::current_exe().context("finding the apr binary")?
+    };
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null());
     if capture {
