@@ -18,7 +18,54 @@ const NORM_EPS: f64 = 1e-5;
 
 /// `max(x, slope·x)`.
 pub(crate) fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
-    Ok(x.maximum(&x.affine(slope, 0.0)?)?)
+    Ok(x.contiguous()?.apply_op1(LeakyReluOp { slope })?)
+}
+
+/// `x > 0 ? x : slope·x` with PyTorch's gradient (`1` or `slope`, `slope` at 0), one pass each
+/// way (a composed `maximum(x, slope·x)` costs five tensor passes in its backward).
+struct LeakyReluOp {
+    slope: f64,
+}
+
+impl CustomOp1 for LeakyReluOp {
+    fn name(&self) -> &'static str {
+        "apr-backbone-leaky-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("leaky relu: input must be contiguous");
+        };
+        let out = match s {
+            CpuStorage::F32(v) => {
+                let k = self.slope as f32;
+                CpuStorage::F32(
+                    v[a..b]
+                        .iter()
+                        .map(|&x| if x > 0.0 { x } else { k * x })
+                        .collect(),
+                )
+            }
+            CpuStorage::F64(v) => {
+                let k = self.slope;
+                CpuStorage::F64(
+                    v[a..b]
+                        .iter()
+                        .map(|&x| if x > 0.0 { x } else { k * x })
+                        .collect(),
+                )
+            }
+            other => candle_core::bail!("leaky relu: f32 or f64 expected, got {:?}", other.dtype()),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let positive = x.gt(0.0)?.to_dtype(x.dtype())?;
+        // 1 where x > 0, slope elsewhere: slope + (1 − slope)·[x > 0].
+        let factor = positive.affine(1.0 - self.slope, self.slope)?;
+        Ok(Some(g.mul(&factor)?))
+    }
 }
 
 /// Predator's "BatchNormBlock": an instance norm over all points of the pair.
@@ -250,9 +297,10 @@ impl Bottleneck {
 
 /// Max over each query's neighbour rows, the shadow counting as a zero row (as the reference
 /// pads the features with one); the gradient goes to the first maximal neighbour.
-#[derive(Debug, Clone)]
 struct MaxPoolOp {
     neighbors: Arc<Neighbors>,
+    /// The forward's winners, kept for the backward of the same call.
+    arg: std::sync::Mutex<Option<Vec<u32>>>,
 }
 
 /// The "none" of [`argmax_rows`]: the shadow's zero is the maximum.
@@ -285,11 +333,10 @@ fn argmax_rows(n: &Neighbors, x: &[f32], c: usize) -> Vec<u32> {
                     started = true;
                     continue;
                 }
-                for ch in 0..c {
-                    if v[ch] > best[ch] {
-                        best[ch] = v[ch];
-                        arg[ch] = j;
-                    }
+                for ((b, a), &x) in best.iter_mut().zip(arg.iter_mut()).zip(v) {
+                    let gt = x > *b;
+                    *b = if gt { x } else { *b };
+                    *a = if gt { j } else { *a };
                 }
             }
         },
@@ -318,6 +365,7 @@ impl CustomOp1 for MaxPoolOp {
         };
         let x = &v[a..b];
         let arg = argmax_rows(&self.neighbors, x, c);
+        let keep = arg.clone();
         let y: Vec<f32> = arg
             .iter()
             .enumerate()
@@ -329,6 +377,7 @@ impl CustomOp1 for MaxPoolOp {
                 }
             })
             .collect();
+        *self.arg.lock().unwrap_or_else(|e| e.into_inner()) = Some(keep);
         Ok((
             CpuStorage::F32(y),
             Shape::from((self.neighbors.num_queries(), c)),
@@ -337,9 +386,12 @@ impl CustomOp1 for MaxPoolOp {
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let (n, c) = x.dims2()?;
-        let xs: Vec<f32> = x.flatten_all()?.to_vec1()?;
         let gs: Vec<f32> = g.flatten_all()?.to_vec1()?;
-        let arg = argmax_rows(&self.neighbors, &xs, c);
+        let cached = self.arg.lock().unwrap_or_else(|e| e.into_inner()).take();
+        let arg = match cached {
+            Some(a) if a.len() == gs.len() => a,
+            _ => argmax_rows(&self.neighbors, &x.flatten_all()?.to_vec1::<f32>()?, c),
+        };
         let mut dx = vec![0f32; n * c];
         for (k, &j) in arg.iter().enumerate() {
             if j != SHADOW_WINS {
@@ -355,6 +407,7 @@ impl CustomOp1 for MaxPoolOp {
 pub(crate) fn max_pool(x: &Tensor, neighbors: &Arc<Neighbors>) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op1(MaxPoolOp {
         neighbors: neighbors.clone(),
+        arg: std::sync::Mutex::new(None),
     })?)
 }
 
@@ -388,7 +441,11 @@ mod tests {
             for ch in 0..c {
                 let mut best: Option<(f32, u32)> = None;
                 for &j in n.row(i) {
-                    let v = if j == shadow { 0.0 } else { x[j as usize * c + ch] };
+                    let v = if j == shadow {
+                        0.0
+                    } else {
+                        x[j as usize * c + ch]
+                    };
                     // The shadow's zero, wherever it sits, counts before every neighbour.
                     let earlier = j == shadow && best.is_some_and(|(b, _)| v == b);
                     if best.is_none_or(|(b, _)| v > b) || earlier {
@@ -406,6 +463,22 @@ mod tests {
     }
 
     #[test]
+    fn leaky_relu_and_its_gradient_are_pytorchs() {
+        let x = candle_core::Var::from_vec(
+            vec![-2.0f64, -0.5, 0.0, 0.5, 3.0],
+            5,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let y = leaky_relu(x.as_tensor(), 0.1).unwrap();
+        // Halving and doubling 0.1 is exact, so these are the literals.
+        assert_eq!(y.to_vec1::<f64>().unwrap(), [-0.2, -0.05, 0.0, 0.5, 3.0]);
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let d = g.get(x.as_tensor()).unwrap().to_vec1::<f64>().unwrap();
+        assert_eq!(d, [0.1, 0.1, 0.1, 1.0, 1.0]);
+    }
+
+    #[test]
     fn the_max_pool_and_its_gradient_match_the_plain_definition() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let (supports, queries, c) = (50, 37, 5);
@@ -416,7 +489,9 @@ mod tests {
         let rows: Vec<Vec<u32>> = (0..queries)
             .map(|_| {
                 let k = rng.random_range(1..=6);
-                (0..k).map(|_| rng.random_range(0..supports as u32)).collect()
+                (0..k)
+                    .map(|_| rng.random_range(0..supports as u32))
+                    .collect()
             })
             .collect();
         let n = Arc::new(Neighbors::from_rows(supports, &rows, None).unwrap());
@@ -434,6 +509,6 @@ mod tests {
             .to_vec1()
             .unwrap();
         assert_eq!(dx, want_dx);
-        assert!(want_y.iter().any(|&v| v == 0.0), "some row loses to the shadow");
+        assert!(want_y.contains(&0.0), "some row loses to the shadow");
     }
 }

@@ -90,11 +90,8 @@ impl SelfAttention {
         // (no shadow): the same values as a `max` over the middle axis of `[N, k, C]`, with a
         // cheaper backward.
         let kk = k.max(1);
-        let groups = std::sync::Arc::new(Neighbors::new(
-            n * kk,
-            kk,
-            (0..(n * kk) as u32).collect(),
-        )?);
+        let groups =
+            std::sync::Arc::new(Neighbors::new(n * kk, kk, (0..(n * kk) as u32).collect())?);
         let edge = |f: &Tensor, conv: &Linear| -> Result<Tensor> {
             let e = if k == 0 {
                 conv.forward(&Tensor::cat(&[f, &f.zeros_like()?], 1)?)?

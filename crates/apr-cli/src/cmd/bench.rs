@@ -528,8 +528,14 @@ fn predator(a: PredatorArgs) -> anyhow::Result<()> {
         a.repeats
     );
     println!("pyramid           median {:8.1} ms", ms(median(tp)));
-    println!("forward           median {:8.1} ms (the pair)", ms(median(tf)));
-    println!("forward+backward  median {:8.1} ms (the pair)", ms(median(tfb)));
+    println!(
+        "forward           median {:8.1} ms (the pair)",
+        ms(median(tf))
+    );
+    println!(
+        "forward+backward  median {:8.1} ms (the pair)",
+        ms(median(tfb))
+    );
     if let Some(m) = peak_memory_mib() {
         println!("peak memory       {m:8.0} MiB");
     }
