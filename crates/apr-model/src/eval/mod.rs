@@ -150,7 +150,8 @@ pub struct Described {
 /// more than `num_points`, that many are drawn without replacement with probability ∝ the
 /// point's overlap × matchability score. Should fewer points than that have a positive score
 /// (where the reference's `np.random.choice` raises and the pair is lost), every positive one
-/// is kept and the rest are drawn uniformly among the others.
+/// is kept and the rest are drawn uniformly among the others. It takes the place of
+/// [`EvalConfig::sample_points`] for the scans it comes with.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScoredSampling {
     /// Overlap × matchability of each point \[1\].
