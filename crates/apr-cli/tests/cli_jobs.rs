@@ -805,6 +805,12 @@ fn predator_trains_evaluates_and_registers_through_the_cli() {
     std::fs::write(&cfg, text_cfg).unwrap();
     let out = train(&cfg, &runs).output().unwrap();
     assert!(out.status.success(), "{}", text(&out.stderr));
+    // The console names the recall that switches the matchability loss.
+    assert!(
+        text(&out.stderr).contains("circle recall"),
+        "{}",
+        text(&out.stderr)
+    );
     let encoder = runs.join("p/checkpoints/encoder.safetensors");
     let ck = apr_model::Checkpoint::read(&encoder).unwrap();
     assert_eq!(ck.neighbor_limits().map(<[usize]>::len), Some(3));

@@ -442,8 +442,13 @@ impl Observer for CliObserver {
 
     fn on_validation(&mut self, r: &ValidationRecord) {
         self.write("validation", r);
+        // Predator's circle-loss recall is what switches its matchability loss on.
+        let circle = r
+            .summary
+            .circle_recall
+            .map_or(String::new(), |c| format!(", circle recall {c:.3}"));
         self.say(format!(
-            "  validation after epoch {}: feature-match recall {:.3}, mean hit ratio {:.3} ({} pairs, {:.1} s)",
+            "  validation after epoch {}: feature-match recall {:.3}, mean hit ratio {:.3}{circle} ({} pairs, {:.1} s)",
             r.epoch,
             r.summary.feature_match_recall,
             r.summary.mean_hit_ratio,
