@@ -31,9 +31,9 @@ use crate::{Error, Result};
 /// The descriptors of one scan, row-aligned.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScanFeatures {
-    /// Integer voxel coordinates \[voxels\].
+    /// Integer voxel coordinates \[voxels\] (FCGF; empty for Predator, whose points are centroids).
     pub coords: Vec<[i32; 3]>,
-    /// The representative (first raw) point of each voxel \[m\].
+    /// The representative point of each voxel \[m\]: the first raw one (FCGF), the centroid (Predator).
     pub points: Vec<[f32; 3]>,
     /// Descriptors, `dim` values per voxel, row-major \[1\].
     pub features: Vec<f32>,

@@ -16,9 +16,10 @@
 //! ([`PredatorAugmentation`]): uniform noise, a random rotation of one of the two clouds,
 //! one scale for both and a shift per cloud.
 
-use apr_cloud::{PointCloud, Pose};
+use apr_cloud::PointCloud;
 use apr_decoder::CircleConfig;
-use nalgebra::{Rotation3, Translation3, UnitQuaternion, Vector3};
+use apr_sparse::kpconv::NeighborCalibration;
+use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 
@@ -270,6 +271,38 @@ impl Default for CalibrationConfig {
     }
 }
 
+impl CalibrationConfig {
+    /// Bins of the neighbour-count histograms: `⌈4/3·π·(deform_radius + 1)³⌉` (905).
+    pub fn histogram_size(&self) -> usize {
+        NeighborCalibration::histogram_size(self.deform_radius)
+    }
+
+    /// The limits the pyramids being calibrated are built with: the histogram size on every
+    /// layer, as the reference.
+    pub fn uncut_limits(&self, num_layers: usize) -> Vec<usize> {
+        vec![self.histogram_size(); num_layers]
+    }
+
+    /// Empty histograms for a network of `num_layers`.
+    pub fn histograms(&self, num_layers: usize) -> NeighborCalibration {
+        NeighborCalibration::new(num_layers, self.histogram_size())
+    }
+
+    /// Whether the histograms have counted enough points on every layer.
+    pub fn enough(&self, calibration: &NeighborCalibration) -> bool {
+        calibration.min_samples() > self.min_samples
+    }
+
+    /// The layers' limits at `keep_ratio`, at least one column each.
+    pub fn limits(&self, calibration: &NeighborCalibration) -> Vec<usize> {
+        calibration
+            .limits(self.keep_ratio)
+            .into_iter()
+            .map(|l| l.max(1))
+            .collect()
+    }
+}
+
 /// The `[predator]` section: what Predator and Predator+APR(a) train and run with beyond the
 /// network's shape (`model.predator`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -414,19 +447,22 @@ pub fn layer0_points(
         .to_vec())
 }
 
-/// `target_from_source` in the augmented frames: `M' = A_t · M · A_s⁻¹` with the similarities
-/// of `aug` (the scale cancels in the rotation; the translation takes it).
-pub fn augmented_truth(m: &Pose, aug: &PairAugmentation) -> Pose {
-    let r = aug.target_rotation * m.rotation * aug.source_rotation.inverse();
-    let ts = aug.source_shift;
-    let t = aug.target_rotation * (m.translation.vector * aug.scale) + aug.target_shift - r * ts;
-    Pose::from_parts(Translation3::from(t), r)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use apr_cloud::Pose;
+    use nalgebra::Translation3;
     use rand::SeedableRng;
+
+    /// `target_from_source` in the augmented frames: `M' = A_t · M · A_s⁻¹` with the similarities
+    /// of `aug` (the scale cancels in the rotation; the translation takes it).
+    fn augmented_truth(m: &Pose, aug: &PairAugmentation) -> Pose {
+        let r = aug.target_rotation * m.rotation * aug.source_rotation.inverse();
+        let ts = aug.source_shift;
+        let t =
+            aug.target_rotation * (m.translation.vector * aug.scale) + aug.target_shift - r * ts;
+        Pose::from_parts(Translation3::from(t), r)
+    }
 
     #[test]
     fn the_augmented_truth_maps_augmented_source_points_onto_augmented_target_points() {

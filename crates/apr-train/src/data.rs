@@ -210,6 +210,16 @@ pub struct Sample {
     pub predator: Option<Box<PredatorInput>>,
 }
 
+impl Sample {
+    /// The source's points moved into the target frame by the ground truth (the first argument
+    /// of Predator's losses).
+    pub fn aligned_source_points(&self) -> Vec<[f32; 3]> {
+        let mut p = self.source.points.clone();
+        apr_cloud::transform_points(&mut p, &self.target_from_source);
+        p
+    }
+}
+
 /// What Predator's network takes of a sample (the losses read the raw points of
 /// [`Sample::source`] and [`Sample::target`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -443,6 +453,44 @@ pub fn prepare_predator_sample(
     })
 }
 
+/// The sample `options` ask for: [`prepare_predator_sample`] when `options.predator` is set,
+/// [`prepare_sample`] otherwise (arguments as theirs).
+#[allow(clippy::too_many_arguments)]
+pub fn prepare_either(
+    pair: PairRef,
+    source: &PointCloud,
+    target: &PointCloud,
+    apcs: Option<(&PointCloud, &PointCloud)>,
+    target_from_source: &Pose,
+    options: &SampleOptions,
+    mode: AugmentMode,
+    rng: Option<&mut ChaCha8Rng>,
+) -> Result<Sample> {
+    match &options.predator {
+        Some(p) => prepare_predator_sample(
+            pair,
+            source,
+            target,
+            apcs,
+            target_from_source,
+            options.max_range,
+            p,
+            mode,
+            rng,
+        ),
+        None => prepare_sample(
+            pair,
+            source,
+            target,
+            apcs,
+            target_from_source,
+            options,
+            mode,
+            rng,
+        ),
+    }
+}
+
 /// A bounded first-in-first-out memo of APCs (they depend only on (sequence, key frame)).
 #[derive(Debug, Default)]
 struct ApcMemo {
@@ -572,20 +620,7 @@ impl SampleSource {
             None => None,
         };
         let m = src.pose(pair.t1).inverse() * src.pose(pair.t0);
-        if let Some(p) = &self.options.predator {
-            return prepare_predator_sample(
-                pair,
-                &k0,
-                &k1,
-                apcs.as_ref().map(|(a, b)| (a.as_ref(), b.as_ref())),
-                &m,
-                self.options.max_range,
-                p,
-                mode,
-                rng,
-            );
-        }
-        prepare_sample(
+        prepare_either(
             pair,
             &k0,
             &k1,

@@ -81,7 +81,7 @@ pub use apr_model::{augment, config, rng};
 pub use checkpoint::{Checkpoint, EpochSums, TrainingState};
 pub use data::{
     AugmentMode, FrameSample, NamedSource, PairRef, Sample, SampleOptions, SampleSource,
-    SharedSource, TrainingData, distill_pairs, pairs_from_list, prepare_sample,
+    SharedSource, TrainingData, distill_pairs, pairs_from_list, prepare_either, prepare_sample,
 };
 pub use model::{BatchLoss, Model};
 pub use optim::{Optimiser, StepPosition, learning_rate};

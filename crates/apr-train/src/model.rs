@@ -386,8 +386,7 @@ impl Model {
         let mut sums = [0f64; 4];
         for s in samples {
             let (fs, ft, out) = self.predator_pair(s)?;
-            let mut aligned = s.source.points.clone();
-            apr_cloud::transform_points(&mut aligned, &s.target_from_source);
+            let aligned = s.aligned_source_points();
             let tgt = &s.target.points;
             let circle = circle_loss(&fs, &ft, &aligned, tgt, &s.positives, &p.circle, rng)?;
             let overlap = overlap_loss(&out.overlap_logits, out.num_source, &s.positives)?;

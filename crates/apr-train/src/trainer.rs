@@ -52,7 +52,6 @@ use crate::rng::{Purpose, stream};
 use crate::validate::{ValidationSummary, hit_ratio};
 use crate::{Error, Result};
 use apr_model::Backbone;
-use apr_sparse::kpconv::NeighborCalibration;
 
 /// Why a step did not update the weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -363,7 +362,7 @@ impl Trainer {
         let predator = (config.backbone() == Backbone::Predator).then(|| PredatorSampleOptions {
             network: config.model.predator.clone(),
             settings: config.predator.clone(),
-            limits: None,
+            limits: model.neighbor_limits().map(<[usize]>::to_vec),
         });
         let options = SampleOptions {
             voxel_size: config.data.voxel_size,
@@ -394,10 +393,6 @@ impl Trainer {
         if let Some(dir) = &checkpoint_dir {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
-        let mut train = train;
-        let mut val = val;
-        train.set_neighbor_limits(model.neighbor_limits().map(<[usize]>::to_vec));
-        val.set_neighbor_limits(model.neighbor_limits().map(<[usize]>::to_vec));
         Ok(Trainer {
             optimiser: Optimiser::new(&config.optimiser),
             config,
@@ -475,10 +470,9 @@ impl Trainer {
     fn calibrate(&mut self) -> Result<Vec<usize>> {
         let c = self.config.predator.calibration.clone();
         let layers = self.config.model.predator.num_layers;
-        let size = NeighborCalibration::histogram_size(c.deform_radius);
         let mut options = self.train.options().clone();
         if let Some(p) = options.predator.as_mut() {
-            p.limits = Some(vec![size; layers]);
+            p.limits = Some(c.uncut_limits(layers));
         }
         let source = SampleSource::new(self.train.sources().to_vec(), options, None, None, 0);
         let mut order = self
@@ -488,7 +482,7 @@ impl Trainer {
             .train
             .clone();
         order.shuffle(&mut stream(self.config.seed, Purpose::Calibration, &[]));
-        let mut cal = NeighborCalibration::new(layers, size);
+        let mut cal = c.histograms(layers);
         let mut read = 0;
         for (k, &pair) in order.iter().take(c.max_pairs).enumerate() {
             let mut rng = stream(self.config.seed, Purpose::Calibration, &[k as u64]);
@@ -497,15 +491,11 @@ impl Trainer {
             if let Some(input) = &s.predator {
                 cal.add(&input.pyramid)?;
             }
-            if cal.min_samples() > c.min_samples {
+            if c.enough(&cal) {
                 break;
             }
         }
-        let limits: Vec<usize> = cal
-            .limits(c.keep_ratio)
-            .into_iter()
-            .map(|l| l.max(1))
-            .collect();
+        let limits = c.limits(&cal);
         tracing::info!(
             ?limits,
             pairs = read,
@@ -610,8 +600,7 @@ impl Trainer {
                     continue;
                 }
                 let (fs, ft, _) = self.model.predator_pair(&s)?;
-                let mut aligned = s.source.points.clone();
-                apr_cloud::transform_points(&mut aligned, &s.target_from_source);
+                let aligned = s.aligned_source_points();
                 let mut sub = stream(self.config.seed, Purpose::Validation, &[key[0], key[1], 2]);
                 let c = apr_decoder::circle_loss(
                     &fs,

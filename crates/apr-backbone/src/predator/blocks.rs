@@ -365,7 +365,6 @@ impl CustomOp1 for MaxPoolOp {
         };
         let x = &v[a..b];
         let arg = argmax_rows(&self.neighbors, x, c);
-        let keep = arg.clone();
         let y: Vec<f32> = arg
             .iter()
             .enumerate()
@@ -377,7 +376,7 @@ impl CustomOp1 for MaxPoolOp {
                 }
             })
             .collect();
-        *self.arg.lock().unwrap_or_else(|e| e.into_inner()) = Some(keep);
+        *self.arg.lock().unwrap_or_else(|e| e.into_inner()) = Some(arg);
         Ok((
             CpuStorage::F32(y),
             Shape::from((self.neighbors.num_queries(), c)),

@@ -20,7 +20,9 @@
 //! reference setting: FCGF ResUNetBN2C 32-d + APR(a) with the paper's defaults, batch 1.
 //! `--gt` holds `target_from_source` as 12 or 16 numbers (row-major 3 × 4 or 4 × 4; identity if
 //! absent). Without APC files each key frame stands in for its own APC (the step then costs
-//! slightly less than with a real 7-frame APC; the printout says so).
+//! slightly less than with a real 7-frame APC; the printout says so). It ends with the process's
+//! peak memory. A Predator config times a Predator step (neighbour limits calibrated on the
+//! pair).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -118,30 +120,24 @@ struct FcgfArgs {
 /// Runs the chosen benchmark.
 pub fn run(args: Args) -> anyhow::Result<()> {
     match args.target {
-        Target::Fcgf(a) => match a.threads {
-            Some(n) => rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .context("building the thread pool")?
-                .install(|| fcgf(a)),
-            None => fcgf(a),
-        },
-        Target::Predator(a) => match a.threads {
-            Some(n) => rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .context("building the thread pool")?
-                .install(|| predator(a)),
-            None => predator(a),
-        },
-        Target::TrainStep(a) => match a.threads {
-            Some(n) => rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .context("building the thread pool")?
-                .install(|| train_step(a)),
-            None => train_step(a),
-        },
+        Target::Fcgf(a) => with_threads(a.threads, || fcgf(a)),
+        Target::Predator(a) => with_threads(a.threads, || predator(a)),
+        Target::TrainStep(a) => with_threads(a.threads, || train_step(a)),
+    }
+}
+
+/// Runs `f` in a pool of `threads` workers (rayon's default pool when `None`).
+fn with_threads(
+    threads: Option<usize>,
+    f: impl FnOnce() -> anyhow::Result<()> + Send,
+) -> anyhow::Result<()> {
+    match threads {
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .context("building the thread pool")?
+            .install(f),
+        None => f(),
     }
 }
 
@@ -184,10 +180,7 @@ fn read_pose(path: &std::path::Path) -> anyhow::Result<apr_cloud::Pose> {
 }
 
 fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
-    use apr_train::{
-        AugmentMode, ExperimentConfig, Model, Optimiser, PairRef, SampleOptions, prepare_sample,
-        rng,
-    };
+    use apr_train::{AugmentMode, ExperimentConfig, Model, Optimiser, PairRef, SampleOptions, rng};
     anyhow::ensure!(a.repeats > 0, "--repeats must be at least 1");
     let config = match &a.config {
         Some(p) => {
@@ -240,9 +233,8 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
     let limits = match options.predator.as_mut() {
         Some(p) => {
             let cal = &config.predator.calibration;
-            let size = apr_sparse::kpconv::NeighborCalibration::histogram_size(cal.deform_radius);
             let layers = p.network.num_layers;
-            p.limits = Some(vec![size; layers]);
+            p.limits = Some(cal.uncut_limits(layers));
             let s = apr_train::data::prepare_predator_sample(
                 pair,
                 &source,
@@ -257,13 +249,9 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
             let input = s
                 .predator
                 .context("a scan has no point left after the range cut and the grid")?;
-            let mut hist = apr_sparse::kpconv::NeighborCalibration::new(layers, size);
+            let mut hist = cal.histograms(layers);
             hist.add(&input.pyramid)?;
-            let limits: Vec<usize> = hist
-                .limits(cal.keep_ratio)
-                .into_iter()
-                .map(|l| l.max(1))
-                .collect();
+            let limits = cal.limits(&hist);
             p.limits = Some(limits.clone());
             Some(limits)
         }
@@ -280,29 +268,16 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         } else {
             None
         };
-        let s = match &options.predator {
-            Some(p) => apr_train::data::prepare_predator_sample(
-                pair,
-                &source,
-                &target,
-                apc_refs,
-                &gt,
-                config.data.max_range,
-                p,
-                AugmentMode::Train,
-                Some(&mut r),
-            )?,
-            None => prepare_sample(
-                pair,
-                &source,
-                &target,
-                apc_refs,
-                &gt,
-                &options,
-                AugmentMode::Train,
-                Some(&mut r),
-            )?,
-        };
+        let s = apr_train::prepare_either(
+            pair,
+            &source,
+            &target,
+            apc_refs,
+            &gt,
+            &options,
+            AugmentMode::Train,
+            Some(&mut r),
+        )?;
         Ok((s, t.elapsed()))
     };
     let mut model = Model::new(&config, &Device::Cpu)?;
@@ -377,7 +352,22 @@ fn train_step(a: TrainStepArgs) -> anyhow::Result<()> {
         v.sort_by(f64::total_cmp);
         println!("{name:<12} median {:8.1} ms", v[v.len() / 2] * 1e3);
     }
+    if let Some(m) = peak_memory_mib() {
+        println!("peak memory  {m:8.0} MiB");
+    }
     Ok(())
+}
+
+/// `repeats` wall times of `f`, after one warm-up call.
+fn timed(repeats: usize, f: &dyn Fn() -> anyhow::Result<()>) -> anyhow::Result<Vec<Duration>> {
+    f()?;
+    (0..repeats)
+        .map(|_| {
+            let t = Instant::now();
+            f()?;
+            Ok(t.elapsed())
+        })
+        .collect()
 }
 
 fn median(mut t: Vec<Duration>) -> Duration {
@@ -417,16 +407,7 @@ fn fcgf(a: FcgfArgs) -> anyhow::Result<()> {
         (y.features() * &grad)?.sum_all()?.backward()?;
         Ok(())
     };
-    let time = |f: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<Vec<Duration>> {
-        f()?; // warm-up
-        (0..a.repeats)
-            .map(|_| {
-                let t = Instant::now();
-                f()?;
-                Ok(t.elapsed())
-            })
-            .collect()
-    };
+    let time = |f: &dyn Fn() -> anyhow::Result<()>| timed(a.repeats, f);
     let tf = time(&forward)?;
     let tfb = time(&forward_backward)?;
     println!(
@@ -457,7 +438,6 @@ fn peak_memory_mib() -> Option<f64> {
 
 fn predator(a: PredatorArgs) -> anyhow::Result<()> {
     use apr_backbone::predator::{Predator, PredatorConfig, PredatorPreset};
-    use apr_sparse::kpconv::NeighborCalibration;
     anyhow::ensure!(a.repeats > 0, "--repeats must be at least 1");
     let preset = match a.preset.as_str() {
         "lite" => PredatorPreset::Lite,
@@ -471,30 +451,21 @@ fn predator(a: PredatorArgs) -> anyhow::Result<()> {
     let grid = config.first_subsampling;
     let s = apr_model::predator::layer0_points(&source, grid, None)?;
     let t = apr_model::predator::layer0_points(&target, grid, None)?;
-    let size = NeighborCalibration::histogram_size(5.0);
+    let calibration = apr_model::predator::CalibrationConfig::default();
     let full = apr_model::features::predator_pyramid(
         &s,
         &t,
         &config,
-        Some(&vec![size; config.num_layers]),
+        Some(&calibration.uncut_limits(config.num_layers)),
     )?;
-    let mut cal = NeighborCalibration::new(config.num_layers, size);
+    let mut cal = calibration.histograms(config.num_layers);
     cal.add(&full)?;
-    let limits: Vec<usize> = cal.limits(0.8).into_iter().map(|l| l.max(1)).collect();
+    let limits = calibration.limits(&cal);
     let varmap = VarMap::new();
     let dev = Device::Cpu;
     let net = Predator::new(&config, seeded_var_builder(&varmap, 0, DType::F32, &dev))?;
     let pyramid = || apr_model::features::predator_pyramid(&s, &t, &config, Some(&limits));
-    let time = |f: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<Vec<Duration>> {
-        f()?; // warm-up
-        (0..a.repeats)
-            .map(|_| {
-                let t = Instant::now();
-                f()?;
-                Ok(t.elapsed())
-            })
-            .collect()
-    };
+    let time = |f: &dyn Fn() -> anyhow::Result<()>| timed(a.repeats, f);
     let tp = time(&|| {
         pyramid()?;
         Ok(())

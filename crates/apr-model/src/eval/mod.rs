@@ -1124,6 +1124,23 @@ fn load_frame(
     }
 }
 
+/// A shared scan or descriptor, or why it could not be had.
+type Cached<T> = std::result::Result<Arc<T>, String>;
+
+/// The scan of `key`, loaded (and thinned, [`EvalConfig::source_keep_fraction`]) on first use
+/// and kept in `frames` until its last pair.
+fn cached_frame(
+    frames: &mut HashMap<FrameKey, Cached<PointCloud>>,
+    source: &mut dyn PairSource,
+    key: &FrameKey,
+    cfg: &EvalConfig,
+) -> Cached<PointCloud> {
+    frames
+        .entry(key.clone())
+        .or_insert_with(|| load_frame(source, key, cfg.source_keep_fraction, cfg.sample_seed))
+        .clone()
+}
+
 /// Evaluates every method on every pair (module docs) and aggregates the records.
 ///
 /// Pairs run one after another, each method in turn; frames and descriptors shared by several
@@ -1189,7 +1206,6 @@ pub fn evaluate_from(
         last_use.insert((p.sequence.clone(), p.t0, thin), i);
         last_use.insert((p.sequence.clone(), p.t1, false), i);
     }
-    type Cached<T> = std::result::Result<Arc<T>, String>;
     let mut frames: HashMap<FrameKey, Cached<PointCloud>> = HashMap::new();
     let mut described: Vec<HashMap<FrameKey, Cached<Described>>> =
         vec![HashMap::new(); methods.len()];
@@ -1249,23 +1265,12 @@ pub fn evaluate_from(
                     if method.describes_pairs() {
                         let mut clouds = Vec::with_capacity(2);
                         for key in &keys {
-                            let c = frames
-                                .entry(key.clone())
-                                .or_insert_with(|| {
-                                    load_frame(
-                                        source,
-                                        key,
-                                        cfg.source_keep_fraction,
-                                        cfg.sample_seed,
-                                    )
-                                })
-                                .clone()
-                                .map_err(|e| {
-                                    (
-                                        PairStatus::LoadFailed,
-                                        format!("frame {} of sequence {}: {e}", key.1, key.0),
-                                    )
-                                });
+                            let c = cached_frame(&mut frames, source, key, cfg).map_err(|e| {
+                                (
+                                    PairStatus::LoadFailed,
+                                    format!("frame {} of sequence {}: {e}", key.1, key.0),
+                                )
+                            });
                             clouds.push(c);
                         }
                         match (&clouds[0], &clouds[1]) {
@@ -1296,17 +1301,7 @@ pub fn evaluate_from(
                                 got.push(d.clone().map_err(|e| (PairStatus::FeaturesFailed, e)));
                                 continue;
                             }
-                            let cloud = frames
-                                .entry(key.clone())
-                                .or_insert_with(|| {
-                                    load_frame(
-                                        source,
-                                        key,
-                                        cfg.source_keep_fraction,
-                                        cfg.sample_seed,
-                                    )
-                                })
-                                .clone();
+                            let cloud = cached_frame(&mut frames, source, key, cfg);
                             let d = match cloud {
                                 Err(e) => Err((
                                     PairStatus::LoadFailed,
@@ -1358,17 +1353,8 @@ pub fn evaluate_from(
                                 let d = match turned[m].get(&key) {
                                     Some(d) => d.clone(),
                                     None => {
-                                        let cloud = frames
-                                            .entry(keys[0].clone())
-                                            .or_insert_with(|| {
-                                                load_frame(
-                                                    source,
-                                                    &keys[0],
-                                                    cfg.source_keep_fraction,
-                                                    cfg.sample_seed,
-                                                )
-                                            })
-                                            .clone();
+                                        let cloud =
+                                            cached_frame(&mut frames, source, &keys[0], cfg);
                                         let heading =
                                             std::f64::consts::TAU * k as f64 / searched as f64;
                                         let d = cloud
