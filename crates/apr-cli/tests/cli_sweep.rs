@@ -201,6 +201,16 @@ fn a_stopped_sweep_resumes_and_a_finished_one_is_not_rerun() {
     assert!(done_then < 4, "stopped after {done_then} of 4 steps: {err}");
     assert!(!root.join("sweep.lock").exists(), "the lock is released");
 
+    // The stopped point's ETA is at its own pace (it has timed steps), the others' at the
+    // sweep's mean.
+    let out = sweep(&spec, &runs).arg("--dry-run").output().unwrap();
+    let err = text(&out.stderr);
+    let line = err.lines().find(|l| l.contains("lr-0.05")).unwrap();
+    assert!(
+        line.contains(&format!("{} steps left", 4 - done_then)) && line.contains("s per step"),
+        "{err}"
+    );
+
     // Resumed: the point continues from its checkpoint, every run and evaluation is done.
     let out = sweep(&spec, &runs).output().unwrap();
     let err = text(&out.stderr);
@@ -251,9 +261,13 @@ fn a_stopped_sweep_resumes_and_a_finished_one_is_not_rerun() {
     }
     assert!(root.join("configs/lr-0.1.toml").is_file());
 
-    // Run again: nothing trains or evaluates, the report is the same.
+    // Run again, on another thread count: nothing trains or evaluates (the thread count
+    // changes the speed, not the result), the report is the same.
     let before = std::fs::read_to_string(root.join("lr-0.1/eval_ratio-1.0/report.json")).unwrap();
-    let out = sweep(&spec, &runs).output().unwrap();
+    let out = sweep(&spec, &runs)
+        .args(["--threads", "1"])
+        .output()
+        .unwrap();
     let err = text(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(!err.contains("] training `"), "nothing retrained: {err}");

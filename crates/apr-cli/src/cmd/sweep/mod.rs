@@ -191,30 +191,46 @@ fn state(sweeps_dir: &Path, sweep: &Path, run: &Run) -> anyhow::Result<State> {
     Ok(State::Started(step as usize))
 }
 
+/// The seconds summed over the timed steps of one run's `metrics.jsonl`, and how many steps
+/// were timed (validation not included); `None` when it has none.
+fn step_seconds(run_dir: &Path) -> Option<(f64, usize)> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).ok()?;
+    let (mut total, mut n) = (0.0, 0usize);
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        if v["type"] == "step"
+            && let Some(t) = v["timing"].as_object()
+        {
+            total += t
+                .values()
+                .filter_map(serde_json::Value::as_f64)
+                .sum::<f64>();
+            n += 1;
+        }
+    }
+    (n > 0).then_some((total, n))
+}
+
 /// Mean seconds per training step over the runs' `metrics.jsonl` so far, and how many steps
 /// were timed.
 fn measured_step_seconds(sweep: &Path, plan: &Plan) -> Option<(f64, usize)> {
-    let (mut total, mut n) = (0.0, 0usize);
-    for run in plan.runs.iter().filter(|r| r.config.is_some()) {
-        let Ok(text) = std::fs::read_to_string(run_dir(sweep, run).join("metrics.jsonl")) else {
-            continue;
-        };
-        for line in text.lines() {
-            let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
-                continue;
-            };
-            if v["type"] == "step"
-                && let Some(t) = v["timing"].as_object()
-            {
-                total += t
-                    .values()
-                    .filter_map(serde_json::Value::as_f64)
-                    .sum::<f64>();
-                n += 1;
-            }
-        }
-    }
+    let (total, n) = plan
+        .runs
+        .iter()
+        .filter(|r| r.config.is_some())
+        .filter_map(|r| step_seconds(&run_dir(sweep, r)))
+        .fold((0.0, 0), |(t, n), (a, b)| (t + a, n + b));
     (n > 0).then(|| (total / n as f64, n))
+}
+
+/// The seconds per step to expect of a run: its own mean where it has timed steps (a point
+/// with a larger decoder or φ is slower than the sweep's mean), else the sweep's mean.
+fn expected_step_seconds(sweep: &Path, run: &Run, sweep_mean: Option<(f64, usize)>) -> Option<f64> {
+    step_seconds(&run_dir(sweep, run))
+        .map(|(t, n)| t / n as f64)
+        .or(sweep_mean.map(|(s, _)| s))
 }
 
 fn duration(s: f64) -> String {
@@ -383,6 +399,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map(|&i| state(&args.sweeps_dir, &sweep, &plan.runs[i]))
         .collect::<anyhow::Result<_>>()?;
     let timing = measured_step_seconds(&sweep, &plan);
+    let step_secs: Vec<Option<f64>> = needed
+        .iter()
+        .map(|&i| expected_step_seconds(&sweep, &plan.runs[i], timing))
+        .collect();
     let left_steps: Vec<Option<usize>> = needed
         .iter()
         .zip(&states)
@@ -404,7 +424,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         evaluation_jobs(&plan, &selected).len(),
         sweep.display()
     );
-    for ((&i, s), left) in needed.iter().zip(&states).zip(&left_steps) {
+    for (((&i, s), left), sps) in needed.iter().zip(&states).zip(&left_steps).zip(&step_secs) {
         let r = &plan.runs[i];
         let what = match s {
             State::Done if r.weights.is_some() => "given checkpoint".to_string(),
@@ -413,10 +433,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             State::Elsewhere(d) => format!("trained as {}", d.display()),
             State::New => "new".to_string(),
         };
-        let eta = match (left, timing) {
+        let eta = match (left, sps) {
             (Some(0), _) => String::new(),
-            (Some(n), Some((sps, _))) => {
-                format!(", {n} steps left, ~{}", duration(*n as f64 * sps))
+            (Some(n), Some(sps)) => {
+                format!(
+                    ", {n} steps left, ~{} at {sps:.1} s per step",
+                    duration(*n as f64 * sps)
+                )
             }
             (Some(n), None) => format!(", {n} steps left"),
             (None, _) => ", steps unbounded (no data.max_pairs_per_epoch)".to_string(),
@@ -430,12 +453,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         String::new()
     };
+    // Each run's left steps at its own pace (module docs of `expected_step_seconds`).
+    let left_seconds: f64 = left_steps
+        .iter()
+        .zip(&step_secs)
+        .filter_map(|(n, s)| Some(n.unwrap_or(0) as f64 * (*s)?))
+        .sum();
     match timing {
         Some((sps, n)) => eprintln!(
-            "training left: {total_left} steps{more}, ~{} at {sps:.2} s per step (the mean of the \
-             {n} steps timed so far in this sweep, validation not included; points with larger \
-             decoders or φ take longer)",
-            duration(total_left as f64 * sps)
+            "training left: {total_left} steps{more}, ~{} (each point at its own mean seconds per \
+             step where it has timed steps, else at {sps:.2} s, the mean of the {n} steps timed so \
+             far in this sweep; validation not included)",
+            duration(left_seconds)
         ),
         None => eprintln!("training left: {total_left} steps{more} (no step timed yet, so no ETA)"),
     }
@@ -463,7 +492,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map(|t| vec!["--threads".to_string(), t.to_string()])
         .unwrap_or_default();
     let started = Instant::now();
-    let mut done_steps = 0usize;
     let to_train: Vec<(usize, &State)> = needed
         .iter()
         .zip(&states)
@@ -510,10 +538,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
         a.extend(ev.spec.eval_args());
-        a.extend(threads.iter().cloned());
         a.extend(["--out".into(), out.display().to_string(), "--json".into()]);
         // `sweep-eval.json`: these options and whether the evaluation finished with them; an
-        // evaluation interrupted under other options (the spec changed) starts afresh.
+        // evaluation interrupted under other options (the spec changed) starts afresh. The
+        // thread count is not among them: it changes the speed, not the result.
         let marker = out.join("sweep-eval.json");
         let recorded: Option<(Vec<String>, bool)> = std::fs::read_to_string(&marker)
             .ok()
@@ -537,6 +565,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         mark(false)?;
         let mut a = a.clone();
+        a.extend(threads.iter().cloned());
         if resume {
             a.push("--resume".into());
         }
@@ -577,24 +606,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for (k, &(i, s)) in to_train.iter().enumerate() {
         let r = &plan.runs[i];
         let cfg_path = config_path(&sweep, r);
-        let left: usize = to_train[k..]
+        // The runs left, each at its own pace so far (else the sweep's mean), re-read now that
+        // the runs trained in this process have timed steps too.
+        let sweep_mean = measured_step_seconds(&sweep, &plan);
+        let left: Option<f64> = to_train[k..]
             .iter()
-            .filter_map(|(j, _)| {
+            .map(|(j, _)| {
                 let idx = needed.iter().position(|n| n == j)?;
-                left_steps[idx]
+                let sps = expected_step_seconds(&sweep, &plan.runs[*j], sweep_mean)?;
+                Some(left_steps[idx].unwrap_or(0) as f64 * sps)
             })
             .sum();
-        let elapsed = started.elapsed().as_secs_f64();
-        let eta = if done_steps > 0 {
-            format!(
-                ", sweep ETA ~{}",
-                duration(left as f64 * elapsed / done_steps as f64)
-            )
-        } else if let Some((sps, _)) = timing {
-            format!(", sweep ETA ~{}", duration(left as f64 * sps))
-        } else {
-            String::new()
-        };
+        let eta = left.map_or(String::new(), |s| format!(", sweep ETA ~{}", duration(s)));
         eprintln!(
             "\n[{}/{}] training `{}` ({}{}){eta}",
             k + 1,
@@ -630,8 +653,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 r.name
             );
         }
-        let idx = needed.iter().position(|n| *n == i).expect("needed");
-        done_steps += left_steps[idx].unwrap_or(0);
         for (j, job) in jobs.iter().enumerate() {
             if job.2 == Some(i) {
                 evaluate(j, job)?;
