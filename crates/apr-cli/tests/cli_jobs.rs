@@ -834,6 +834,12 @@ fn predator_trains_evaluates_and_registers_through_the_cli() {
     // Described as pairs: both frames of each pair, nothing failed before registration.
     assert!(!records.contains("features_failed"), "{records}");
     assert!(!records.contains("load_failed"), "{records}");
+    // Predator's tester's RANSAC, whatever the shared budget (`--ransac-iterations 20000`).
+    let md = std::fs::read_to_string(eval_out.join("report.md")).unwrap();
+    assert!(
+        md.contains("Predator's RANSAC") && md.contains("stop after 1000 validated hypotheses"),
+        "{md}"
+    );
 
     let scans = data.join("sequences/01/velodyne");
     let out = apr()

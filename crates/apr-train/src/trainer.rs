@@ -25,7 +25,8 @@
 //!
 //! **Files.** The trainer writes only in the checkpoint folder its caller names:
 //! `last.safetensors` (the resume point, after every epoch and every
-//! `checkpoint_every_steps`), `<stage>-best.safetensors` (best validation of the stage),
+//! `checkpoint_every_steps`), `<stage>-best.safetensors` (best validation of the stage: the
+//! feature-match recall, Predator's circle recall),
 //! `<stage>-last.safetensors` (the stage's final weights) and `encoder.safetensors` (the final
 //! encoder, weights only). Metrics go to the caller's [`Observer`].
 
@@ -845,14 +846,14 @@ impl Trainer {
                     self.state.saliency_on = on;
                     self.model.set_saliency_on(on);
                 }
-                let is_best = validation.as_ref().is_some_and(|v| {
-                    self.state
-                        .best_metric
-                        .is_none_or(|b| v.feature_match_recall > b)
-                });
+                // The stage's best: Predator's by its circle recall (the reference keeps
+                // `model_best_recall.pth`), FCGF's by its feature-match recall.
+                let metric = validation
+                    .as_ref()
+                    .map(|v| v.circle_recall.unwrap_or(v.feature_match_recall));
+                let is_best = metric.is_some_and(|m| self.state.best_metric.is_none_or(|b| m > b));
                 if is_best {
-                    let v = validation.as_ref().expect("is_best implies a validation");
-                    self.state.best_metric = Some(v.feature_match_recall);
+                    self.state.best_metric = metric;
                     self.state.best_epoch = Some(self.state.epoch);
                     if self.config.schedule.stage_init == StageInit::Best {
                         self.best_weights = Some(self.weights_snapshot()?);
@@ -984,6 +985,10 @@ impl Trainer {
             self.state.best_metric = None;
             self.state.best_epoch = None;
             self.state.initial_validation_done = false;
+            // Predator's matchability loss starts each stage off, as the reference's fresh
+            // trainer of a finetune launch does, until a validation recall passes the threshold.
+            self.state.saliency_on = false;
+            self.model.set_saliency_on(false);
             self.best_weights = None;
             self.state.epoch_sums = EpochSums::default();
         } else {

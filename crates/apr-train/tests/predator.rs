@@ -182,6 +182,38 @@ fn the_matchability_loss_switches_on_with_the_validation_recall() {
     assert_eq!(weights, [0.0, 0.0, 1.0, 1.0]);
     let last = Checkpoint::read(&dir.path().join("last.safetensors")).unwrap();
     assert!(last.state().unwrap().saliency_on);
+    // The stage's best is by circle recall (the reference's `model_best_recall.pth`).
+    let best_recall = rec
+        .validations
+        .iter()
+        .filter(|v| v.epoch > 0)
+        .map(|v| v.summary.circle_recall.unwrap())
+        .fold(f64::NEG_INFINITY, f64::max);
+    let stage = &config.schedule.stages[0].name;
+    let best = Checkpoint::read(&dir.path().join(format!("{stage}-best.safetensors"))).unwrap();
+    assert_eq!(best.state().unwrap().best_metric, Some(best_recall));
+    // A second stage starts with it off again (the reference's finetune launch is a fresh
+    // trainer) and its own first validation turns it back on.
+    let mut two = config.clone();
+    let first = two.schedule.stages[0].clone();
+    two.schedule.stages = vec![
+        first.clone(),
+        apr_model::config::StageConfig {
+            name: "finetune".into(),
+            ..first
+        },
+    ];
+    let mut rec = Recorder::default();
+    Trainer::new(two, common::data(), None)
+        .unwrap()
+        .run(&mut rec)
+        .unwrap();
+    let weights: Vec<f64> = rec
+        .steps
+        .iter()
+        .map(|s| s.outcome.predator.unwrap().matchability_weight)
+        .collect();
+    assert_eq!(weights, [0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0]);
     // A threshold no recall reaches keeps it off.
     config.predator.saliency_recall_threshold = 1.0;
     let mut rec = Recorder::default();

@@ -20,7 +20,9 @@
 //!
 //! Per pair and method: descriptors of every voxel of both frames, nearest neighbours in
 //! feature space, RANSAC with the reference settings (0.3 m, n = 4, EdgeLength 0.9,
-//! Distance 0.3 m) and `--ransac-iterations` hypotheses (the reference: 4 000 000),
+//! Distance 0.3 m) and `--ransac-iterations` hypotheses (the reference: 4 000 000); Predator
+//! checkpoints get Predator's tester (5 000 score-sampled points, 50 000 hypotheses stopping
+//! after 1 000 validated ones; `--predator-ransac shared` gives them the budget above);
 //! `--sample-points 5000` for `test_fcgf.py`'s sampling mode, `--icp` to refine; RRE, RTE and
 //! the loose / normal / strict verdicts. Pairs that fail to load or register are failures in
 //! every table, never dropped.
@@ -52,6 +54,7 @@ use apr_data::{
 };
 use apr_model::eval::{EvalConfig, EvalMethod, EvalReport, NamedCriterion, PairSource, PairStatus};
 use apr_model::{Encoder, ExperimentConfig};
+use apr_register::RansacConfig;
 
 use super::output::{
     DatasetSource, Logged, Progress, RECORDS_LOG, RecordLog, print_tables, read_log,
@@ -112,6 +115,11 @@ pub struct Args {
     /// RANSAC iteration budget in hypotheses (the reference: 4 000 000, never stopping early).
     #[arg(long, default_value_t = 4_000_000)]
     pub ransac_iterations: usize,
+    /// RANSAC of Predator checkpoints: `predator` (Predator's tester: 50 000 hypotheses,
+    /// stopping after 1 000 validated ones, as the paper's Predator rows) or `shared` (the
+    /// learned descriptors' RANSAC, `--ransac-iterations`, for a comparison under one budget).
+    #[arg(long, value_enum, default_value_t = PredatorRansacArg::Predator)]
+    pub predator_ransac: PredatorRansacArg,
     /// Match this many random voxels per cloud (`test_fcgf.py`: 5000) instead of all.
     #[arg(long)]
     pub sample_points: Option<usize>,
@@ -176,6 +184,15 @@ pub struct Args {
     /// How each heading is scored before the finalists are chosen (with `--heading-search`).
     #[arg(long, value_enum, default_value_t = HeadingProbeArg::Mutual)]
     pub heading_probe: HeadingProbeArg,
+}
+
+/// `--predator-ransac`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PredatorRansacArg {
+    /// Predator's KITTI tester (`apr_register::RansacConfig::predator`).
+    Predator,
+    /// The RANSAC of every other learned method.
+    Shared,
 }
 
 /// `--heading-probe`.
@@ -506,6 +523,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut cfg = EvalConfig::default();
     cfg.ransac.max_iterations = args.ransac_iterations;
     cfg.ransac.seed = args.seed;
+    if let Some(r) = cfg.fpfh_ransac.as_mut() {
+        r.seed = args.seed;
+    }
+    cfg.predator_ransac = match args.predator_ransac {
+        PredatorRansacArg::Predator => cfg.predator_ransac.map(|r| RansacConfig {
+            seed: args.seed,
+            ..r
+        }),
+        PredatorRansacArg::Shared => None,
+    };
     cfg.sample_seed = args.seed;
     cfg.sample_points = args.sample_points;
     cfg.estimators = args.estimator.clone();

@@ -18,8 +18,9 @@
 //! encoder's, computed for every voxel as in training (the checkpoint's voxel size and range;
 //! `--voxel` is ignored), and the estimator uses the reference evaluation's settings (RANSAC:
 //! 0.3 m, `ransac_n` 4, EdgeLength 0.9, Distance 0.3 m, no mutual filter, `--ransac-iterations`
-//! hypotheses; the graph: [`apr_register::GraphConfig::default`]), exactly as one pair of `apr
-//! eval`; `--icp` refines on the voxel points.
+//! hypotheses, and for a Predator checkpoint Predator's tester's stop after 1 000 validated
+//! hypotheses on its 5 000 score-sampled points; the graph: [`apr_register::GraphConfig::default`]),
+//! exactly as one pair of `apr eval`; `--icp` refines on the voxel points.
 
 use std::path::{Path, PathBuf};
 
@@ -384,6 +385,10 @@ fn run_learned(
     let mut cfg = apr_model::eval::EvalConfig::default();
     cfg.ransac.max_iterations = args.ransac_iterations;
     cfg.ransac.seed = args.seed;
+    if let Some(r) = cfg.predator_ransac.as_mut() {
+        r.max_iterations = args.ransac_iterations;
+        r.seed = args.seed;
+    }
     cfg.estimators = vec![args.estimator];
     if args.icp {
         cfg.icp = Some(apr_register::IcpConfig::default());

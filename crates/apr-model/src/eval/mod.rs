@@ -29,7 +29,10 @@
 //! with its own RANSAC recipe ([`EvalConfig::fpfh_ransac`]: the project's FPFH baseline, mutual
 //! filter, `ransac_n` 3, 0.6 m): under the reference's settings its few percent of correct
 //! matches almost never yield a hypothesis that passes the checkers (`fpfh_ransac = None` runs
-//! it so). Each record also carries the correspondences' true inlier ratio, which tells a
+//! it so). Predator encoders take Predator's tester's RANSAC ([`EvalConfig::predator_ransac`]:
+//! 50 000 iterations stopping after 1 000 validated hypotheses, on the 5 000 score-sampled
+//! points), as the paper's Predator rows were made; `predator_ransac = None` gives them the
+//! learned descriptors' `ransac`. Each record also carries the correspondences' true inlier ratio, which tells a
 //! descriptor that gave RANSAC nothing from a RANSAC budget that was too small.
 //!
 //! **No pair is dropped.** A pair whose ground truth or frames fail to load, whose
@@ -291,6 +294,11 @@ pub struct EvalConfig {
     /// 4 points within 0.3 m) FPFH's few percent of correct matches almost never give a
     /// hypothesis that passes the checkers within a budget that fits a CPU.
     pub fpfh_ransac: Option<RansacConfig>,
+    /// RANSAC of Predator encoders (rows "Predator", "Predator+APR(a)"); `None` runs them with
+    /// `ransac` too. Default: Predator's KITTI tester ([`RansacConfig::predator`]: 50 000
+    /// iterations, stopping after 1 000 validated hypotheses, 0.3 m, `ransac_n` 4), the
+    /// protocol of the paper's Predator rows (Predator_APR tests with Predator's tester).
+    pub predator_ransac: Option<RansacConfig>,
     /// The correspondence-graph estimator of the learned descriptors (default
     /// [`GraphConfig::default`]: SC²-PCR's KITTI settings, no mutual filter).
     pub graph: GraphConfig,
@@ -376,6 +384,7 @@ impl Default for EvalConfig {
         EvalConfig {
             ransac: RansacConfig::default(),
             fpfh_ransac: Some(RansacConfig::fpfh_baseline()),
+            predator_ransac: Some(RansacConfig::predator()),
             graph: GraphConfig::default(),
             fpfh_graph: Some(GraphConfig::fpfh()),
             estimators: vec![EstimatorKind::Ransac],
@@ -401,8 +410,9 @@ impl Default for EvalConfig {
 impl EvalConfig {
     /// The RANSAC settings of `method`.
     pub fn ransac_for(&self, method: &EvalMethod) -> &RansacConfig {
-        match (&method.kind, &self.fpfh_ransac) {
-            (MethodKind::Fpfh(_), Some(r)) => r,
+        match (&method.kind, &self.fpfh_ransac, &self.predator_ransac) {
+            (MethodKind::Fpfh(_), Some(r), _) => r,
+            (MethodKind::Encoder(e), _, Some(r)) if e.describes_pairs() => r,
             _ => &self.ransac,
         }
     }
@@ -474,6 +484,10 @@ impl EvalConfig {
         if let Some(r) = &self.fpfh_ransac {
             r.validate()
                 .map_err(|e| Error::config("fpfh_ransac", "", e.to_string()))?;
+        }
+        if let Some(r) = &self.predator_ransac {
+            r.validate()
+                .map_err(|e| Error::config("predator_ransac", "", e.to_string()))?;
         }
         if let Some(icp) = &self.icp {
             icp.validate()

@@ -542,10 +542,10 @@ impl EvalReport {
                 }
             )
         };
-        let _ =
-            write!(
+        let _ = write!(
             s,
-            "\nSettings: estimators {}; RANSAC {}; FPFH's RANSAC {}; graph {}; FPFH's graph {}; \
+            "\nSettings: estimators {}; RANSAC {}; FPFH's RANSAC {}; Predator's RANSAC {}; graph {}; \
+             FPFH's graph {}; \
              {}; ICP {}; heading search {}{}. RR counts every pair of the list: a pair that fails \
              to load, describe or register is a failure, never dropped.\n\n",
             self.config
@@ -557,6 +557,10 @@ impl EvalReport {
             describe(&self.config.ransac),
             self.config
                 .fpfh_ransac
+                .as_ref()
+                .map_or("the same".to_string(), describe),
+            self.config
+                .predator_ransac
                 .as_ref()
                 .map_or("the same".to_string(), describe),
             describe_graph(&self.config.graph),
@@ -573,11 +577,13 @@ impl EvalReport {
             } else {
                 "off"
             },
-            self.config.heading_search.map_or("off".to_string(), |h| format!(
-                "{} headings for the learned methods, probes of {} hypotheses on {} voxels per \
+            self.config
+                .heading_search
+                .map_or("off".to_string(), |h| format!(
+                    "{} headings for the learned methods, probes of {} hypotheses on {} voxels per \
                  side (their time is in the descriptor and registration columns)",
-                h.num_headings, h.probe_iterations, h.probe_points
-            )),
+                    h.num_headings, h.probe_iterations, h.probe_points
+                )),
             self.config
                 .source_keep_fraction
                 .map_or(String::new(), |f| format!(

@@ -857,3 +857,34 @@ fn scored_sampling_draws_by_score_and_keeps_every_positive_when_they_are_few() {
     };
     assert!(sample_scored(&d, &bad, 1).is_err());
 }
+
+#[test]
+fn predator_rows_take_predators_ransac_unless_told_to_share() {
+    let mut config = crate::ExperimentConfig::default();
+    config.model.method = crate::config::Method::Predator;
+    config.model.predator = apr_backbone::predator::PredatorConfig::preset(
+        apr_backbone::predator::PredatorPreset::Lite,
+    );
+    let predator = EvalMethod::encoder("Predator", Encoder::random(&config).unwrap());
+    let fcgf = EvalMethod::encoder(
+        "FCGF",
+        Encoder::random(&crate::ExperimentConfig::default()).unwrap(),
+    );
+    let mut cfg = EvalConfig::default();
+    assert_eq!(*cfg.ransac_for(&predator), RansacConfig::predator());
+    assert_eq!(cfg.ransac_for(&predator).max_iterations, 50_000);
+    assert_eq!(*cfg.ransac_for(&fcgf), cfg.ransac);
+    assert_eq!(
+        *cfg.ransac_for(&EvalMethod::fpfh()),
+        RansacConfig::fpfh_baseline()
+    );
+    cfg.predator_ransac = None;
+    assert_eq!(*cfg.ransac_for(&predator), cfg.ransac);
+    // An invalid Predator recipe is refused by name.
+    cfg.predator_ransac = Some(RansacConfig {
+        ransac_n: 2,
+        ..RansacConfig::predator()
+    });
+    let e = cfg.validate().unwrap_err();
+    assert!(e.to_string().contains("predator_ransac"), "{e}");
+}
