@@ -252,6 +252,12 @@ fn a_stopped_sweep_resumes_and_a_finished_one_is_not_rerun() {
     assert!(md.contains("| FCGF-m0.5 (ratio = 1.0) |"), "{md}");
     assert!(md.contains("| FPFH (ratio = 0.5) |"), "{md}");
     assert!(!md.contains("not run"), "{md}");
+    // Each evaluation's own command, the axis value in it.
+    assert!(
+        md.contains("- `eval_ratio-0.5`: `apr eval") && md.contains("--downsample-source 0.5"),
+        "{md}"
+    );
+    assert!(md.contains("- `eval_ratio-1.0`: `apr eval"), "{md}");
     let csv = std::fs::read_to_string(root.join("results.csv")).unwrap();
     // 3 models and FPFH, 2 evaluations, RANSAC only.
     assert_eq!(csv.lines().count(), 1 + 4 * 2, "{csv}");

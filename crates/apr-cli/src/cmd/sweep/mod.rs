@@ -785,11 +785,24 @@ fn write_report(
             trained.join("; ")
         );
     }
-    let _ = writeln!(
-        md,
-        "Evaluation: `apr eval {}` per model.\n",
-        plan.evaluations[0].spec.eval_args().join(" ")
-    );
+    if let [only] = plan.evaluations.as_slice() {
+        let _ = writeln!(
+            md,
+            "Evaluation: `apr eval {}` per model.\n",
+            only.spec.eval_args().join(" ")
+        );
+    } else {
+        md.push_str("Evaluations, each per model:\n\n");
+        for ev in &plan.evaluations {
+            let _ = writeln!(
+                md,
+                "- `{}`: `apr eval {}`",
+                ev.folder,
+                ev.spec.eval_args().join(" ")
+            );
+        }
+        md.push('\n');
+    }
     md.push_str(&table::markdown(plan, &rows, criterion));
     let mut charts = Vec::new();
     for m in [Measure::Rr, Measure::Rre, Measure::Rte] {
