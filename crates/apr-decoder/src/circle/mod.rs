@@ -36,8 +36,10 @@
 //! would (the reference clamps the logarithm at −100 instead).
 //!
 //! Empty cases, where the reference takes the mean of nothing (NaN): [`circle_loss`] returns
-//! `None` when no correspondence survives the selection or no row or no column has both a
-//! positive and a negative; the class-balanced losses return `None` on an empty label set.
+//! `None` when no correspondence survives the selection, and a zero loss (no gradient) with
+//! the recall when no row or no column has both a positive and a negative (the reference's
+//! `get_recall` reports that recall too); the class-balanced losses return `None` on an empty
+//! label set.
 
 use candle_core::{D, DType, Tensor};
 use rand::Rng;
@@ -269,7 +271,11 @@ pub fn circle_loss<R: Rng + ?Sized>(
     }
     let recall = hit as f64 / (gt_pos as f64 + 1e-12);
     if row_sel.is_empty() || col_sel.is_empty() {
-        return Ok(None);
+        return Ok(Some(CircleOutput {
+            loss: Tensor::zeros((), dt, dev)?,
+            recall,
+            num_points: p,
+        }));
     }
 
     let mask = |m: &[bool]| -> Result<Tensor> {

@@ -91,7 +91,7 @@ fn the_circle_loss_selects_and_caps_and_knows_when_it_is_undefined() {
     assert_eq!(few.num_points, 39);
     // Identical descriptors on both sides: every source point's nearest is its own match.
     assert!((few.recall - 1.0).abs() < 1e-9);
-    // Nothing within the radius, or no negatives (all points together): undefined.
+    // Nothing within the radius: undefined.
     assert!(
         circle_loss(
             fs.as_tensor(),
@@ -105,20 +105,31 @@ fn the_circle_loss_selects_and_caps_and_knows_when_it_is_undefined() {
         .unwrap()
         .is_none()
     );
+    // No negatives (all points together): no loss, but the recall is still measured (every
+    // pair is a positive, so every nearest descriptor is one).
     let same = vec![[0.0f32; 3]; n];
-    assert!(
-        circle_loss(
-            fs.as_tensor(),
-            ft.as_tensor(),
-            &same,
-            &same,
-            &corr[..10],
-            &cfg,
-            &mut rng
-        )
-        .unwrap()
-        .is_none()
+    let together = circle_loss(
+        fs.as_tensor(),
+        ft.as_tensor(),
+        &same,
+        &same,
+        &corr[..10],
+        &cfg,
+        &mut rng,
+    )
+    .unwrap()
+    .unwrap();
+    assert_eq!(
+        together
+            .loss
+            .to_dtype(candle_core::DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap(),
+        0.0
     );
+    assert!((together.recall - 1.0).abs() < 1e-9);
+    assert_eq!(together.num_points, 10);
     // Bad input names itself.
     let e = circle_loss(
         fs.as_tensor(),
