@@ -191,10 +191,10 @@ fn state(sweeps_dir: &Path, sweep: &Path, run: &Run) -> anyhow::Result<State> {
     Ok(State::Started(step as usize))
 }
 
-/// The seconds summed over the timed steps of one run's `metrics.jsonl`, and how many steps
-/// were timed (validation not included); `None` when it has none.
-fn step_seconds(run_dir: &Path) -> Option<(f64, usize)> {
-    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).ok()?;
+/// The seconds summed over the timed steps of the `metrics.jsonl` in `dir`, and how many
+/// steps were timed (validation not included); `None` when the file cannot be read.
+fn step_timing(dir: &Path) -> Option<(f64, usize)> {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).ok()?;
     let (mut total, mut n) = (0.0, 0usize);
     for line in text.lines() {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
@@ -210,27 +210,42 @@ fn step_seconds(run_dir: &Path) -> Option<(f64, usize)> {
             n += 1;
         }
     }
-    (n > 0).then_some((total, n))
+    Some((total, n))
 }
 
-/// Mean seconds per training step over the runs' `metrics.jsonl` so far, and how many steps
-/// were timed.
-fn measured_step_seconds(sweep: &Path, plan: &Plan) -> Option<(f64, usize)> {
-    let (total, n) = plan
+/// The training pace so far, from every run's `metrics.jsonl` in the sweep's folder (each
+/// read once).
+struct Pace {
+    /// Mean seconds per step over all timed steps of the sweep, and how many were timed.
+    mean: Option<(f64, usize)>,
+    /// Per run (`plan.runs` order), the seconds per step to expect: its own mean where it has
+    /// timed steps (a point with a larger decoder or φ is slower than the sweep's mean), else
+    /// the sweep's mean.
+    per_run: Vec<Option<f64>>,
+}
+
+fn pace(sweep: &Path, plan: &Plan) -> Pace {
+    let timings: Vec<Option<(f64, usize)>> = plan
         .runs
         .iter()
-        .filter(|r| r.config.is_some())
-        .filter_map(|r| step_seconds(&run_dir(sweep, r)))
+        .map(|r| {
+            r.config
+                .is_some()
+                .then(|| step_timing(&run_dir(sweep, r)))
+                .flatten()
+                .filter(|&(_, n)| n > 0)
+        })
+        .collect();
+    let (total, n) = timings
+        .iter()
+        .flatten()
         .fold((0.0, 0), |(t, n), (a, b)| (t + a, n + b));
-    (n > 0).then(|| (total / n as f64, n))
-}
-
-/// The seconds per step to expect of a run: its own mean where it has timed steps (a point
-/// with a larger decoder or φ is slower than the sweep's mean), else the sweep's mean.
-fn expected_step_seconds(sweep: &Path, run: &Run, sweep_mean: Option<(f64, usize)>) -> Option<f64> {
-    step_seconds(&run_dir(sweep, run))
-        .map(|(t, n)| t / n as f64)
-        .or(sweep_mean.map(|(s, _)| s))
+    let mean = (n > 0).then(|| (total / n as f64, n));
+    let per_run = timings
+        .iter()
+        .map(|t| t.map(|(t, n)| t / n as f64).or(mean.map(|(s, _)| s)))
+        .collect();
+    Pace { mean, per_run }
 }
 
 fn duration(s: f64) -> String {
@@ -398,11 +413,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .iter()
         .map(|&i| state(&args.sweeps_dir, &sweep, &plan.runs[i]))
         .collect::<anyhow::Result<_>>()?;
-    let timing = measured_step_seconds(&sweep, &plan);
-    let step_secs: Vec<Option<f64>> = needed
-        .iter()
-        .map(|&i| expected_step_seconds(&sweep, &plan.runs[i], timing))
-        .collect();
+    let pace_now = pace(&sweep, &plan);
+    let timing = pace_now.mean;
+    let step_secs: Vec<Option<f64>> = needed.iter().map(|&i| pace_now.per_run[i]).collect();
     let left_steps: Vec<Option<usize>> = needed
         .iter()
         .zip(&states)
@@ -453,7 +466,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         String::new()
     };
-    // Each run's left steps at its own pace (module docs of `expected_step_seconds`).
+    // Each run's left steps at its own pace (`Pace::per_run`).
     let left_seconds: f64 = left_steps
         .iter()
         .zip(&step_secs)
@@ -608,13 +621,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let cfg_path = config_path(&sweep, r);
         // The runs left, each at its own pace so far (else the sweep's mean), re-read now that
         // the runs trained in this process have timed steps too.
-        let sweep_mean = measured_step_seconds(&sweep, &plan);
+        let per_run = pace(&sweep, &plan).per_run;
         let left: Option<f64> = to_train[k..]
             .iter()
             .map(|(j, _)| {
                 let idx = needed.iter().position(|n| n == j)?;
-                let sps = expected_step_seconds(&sweep, &plan.runs[*j], sweep_mean)?;
-                Some(left_steps[idx].unwrap_or(0) as f64 * sps)
+                Some(left_steps[idx].unwrap_or(0) as f64 * per_run[*j]?)
             })
             .sum();
         let eta = left.map_or(String::new(), |s| format!(", sweep ETA ~{}", duration(s)));
@@ -753,20 +765,7 @@ fn write_report(
                 .get(&r.name)
                 .cloned()
                 .unwrap_or_else(|| sweep.join(&r.name));
-            let text = std::fs::read_to_string(dir.join("metrics.jsonl")).ok()?;
-            let (mut secs, mut n) = (0.0, 0);
-            for line in text.lines() {
-                if let Ok(v) = serde_json::from_str::<serde_json::Value>(line)
-                    && v["type"] == "step"
-                    && let Some(t) = v["timing"].as_object()
-                {
-                    secs += t
-                        .values()
-                        .filter_map(serde_json::Value::as_f64)
-                        .sum::<f64>();
-                    n += 1;
-                }
-            }
+            let (secs, n) = step_timing(&dir)?;
             Some(format!(
                 "`{}` {n}/{steps} steps, {:.1} s per step{}",
                 r.name,
